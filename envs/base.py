@@ -1,0 +1,38 @@
+"""The environment interface: static facts plus pure reset/step functions of explicit physical params.
+
+A task is written for one environment and one parameter set; clients are a vmapped axis over both, so
+each client can carry its own physics without recompiling. `params` is a flat dict of float leaves.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Callable, Mapping
+
+import jax
+
+Params = Mapping[str, jax.Array]
+PhysicsState = Any
+
+
+@dataclass(frozen=True)
+class Task:
+    """A JAX task. `reset(key, params) -> state`, `observe(state, params) -> obs`,
+    `step(state, action, params) -> (state, reward, terminated)`.
+
+    `varied` names the physical parameters that per-client heterogeneity scales; `nominal` holds every
+    parameter at its reference value (gymnasium's defaults for the classic tasks).
+    """
+
+    name: str
+    obs_dim: int
+    act_dim: int
+    max_action: float
+    max_episode_steps: int
+    nominal: Mapping[str, float]
+    varied: tuple[str, ...]
+    reset: Callable[[jax.Array, Params], PhysicsState]
+    observe: Callable[[PhysicsState, Params], jax.Array]
+    step: Callable[[PhysicsState, jax.Array, Params], tuple[PhysicsState, jax.Array, jax.Array]]
+    default_local_steps: int  # communication period N_c (SCCD's setup for the Gym tasks)
+    default_rounds: int
+    td3_defaults: Mapping[str, float] = field(default_factory=dict)  # per-task learner settings

@@ -1,0 +1,60 @@
+"""The auxiliary model (AM): regulates the actor's loss through a meta-gradient (paper Eq. 4-9,
+design.md §2.2). Called at every actor-update step, after the regular actor step."""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from fdrl_jax.replay import Batch
+from fdrl_jax.sparse import apply_masks
+from fdrl_jax.td3 import TD3, AgentState, adam_step, actor_loss, td_target
+
+
+def aux_actor_step(td3: TD3, aux_variables: dict, actor_variables: dict, batch: Batch) -> dict:
+    """theta-bar_mu = theta_mu + alpha_aux * grad_theta_mu mean_D0 theta-hat(phi(s), s, a)  (Eq. 5).
+
+    Differentiable in `aux_variables` (this is what the meta-gradient flows through)."""
+    masks = actor_variables["masks"]
+
+    def aux_value(actor_params):
+        _, phi = td3.actor.apply({"params": actor_params, "masks": masks}, batch.obs)
+        return jnp.mean(td3.aux.apply(aux_variables, phi, batch.obs, batch.action))
+
+    grads = jax.grad(aux_value)(actor_variables["params"])
+    stepped = jax.tree.map(lambda p, g: p + td3.aux_step_size * g, actor_variables["params"], grads)
+    return apply_masks(stepped, masks)
+
+
+def aux_loss(
+    td3: TD3, aux_params, agent: AgentState, batch: Batch, aux_batch: Batch, j1: jax.Array, y_aux: jax.Array
+) -> tuple[jax.Array, tuple]:
+    """L1 + L2 as a function of the auxiliary model's params (Eq. 7-8).
+
+    L2 = tanh(J2 - J1), with J2 = -mean_{D0aux} Q1(s^, pi_{theta-bar}(s^)) after the auxiliary step.
+    L1 ("td") = mean_{D0aux} (y^ - theta-hat(phi(s^), s^, a^))^2, or 0 ("literal": Eq. 7 as printed
+    does not depend on theta-hat). Returns (loss, (theta-bar_mu params, info))."""
+    aux_variables = {"params": aux_params, "masks": agent.aux.masks}
+    actor_bar = aux_actor_step(td3, aux_variables, agent.actor.variables, batch)
+    j2 = actor_loss(td3, actor_bar, agent.actor.masks, agent.critic.variables, aux_batch.obs)
+    l2 = jnp.tanh(j2 - j1)
+    if td3.aux_l1 == "td":
+        _, phi = td3.actor.apply(agent.actor.variables, aux_batch.obs)
+        pred = td3.aux.apply(aux_variables, jax.lax.stop_gradient(phi), aux_batch.obs, aux_batch.action)
+        l1 = jnp.mean((y_aux - pred) ** 2)
+    else:
+        l1 = jnp.zeros(())
+    return l1 + l2, (actor_bar, {"aux_l1": l1, "aux_l2": l2, "aux_j1": j1, "aux_j2": j2})
+
+
+def update_aux(td3: TD3, agent: AgentState, batch: Batch, aux_batch: Batch, key: jax.Array) -> tuple[AgentState, dict]:
+    """Steps 2-6 of design.md §2.2: J1, the meta-gradient of L1 + L2 (Adam on the auxiliary model),
+    and the actor keeping theta-bar_mu (computed with the auxiliary model before its update)."""
+    j1 = jax.lax.stop_gradient(
+        actor_loss(td3, agent.actor.params, agent.actor.masks, agent.critic.variables, aux_batch.obs)
+    )
+    y_aux = td_target(td3, agent, aux_batch, key)
+    (_, (actor_bar, info)), grads = jax.value_and_grad(
+        lambda p: aux_loss(td3, p, agent, batch, aux_batch, j1, y_aux), has_aux=True
+    )(agent.aux.params)
+    aux = adam_step(td3.aux_opt, agent.aux, grads)
+    return agent.replace(aux=aux, actor=agent.actor.with_params(jax.lax.stop_gradient(actor_bar))), info

@@ -1,0 +1,182 @@
+"""A client's local phase: act, step its environment, store, and learn, one update per env step.
+
+`make_client_update` returns pure functions for ONE client; the round vmaps them over the clients axis.
+The global step index `t` is shared by all clients and passed unbatched, so the schedule (warm-up,
+delayed actor updates, drop/grow) stays a real `lax.cond` under vmap instead of computing both branches.
+"""
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from envs.dynamic import DynamicEnv, EpisodeState
+from fdrl_jax import sparse
+from fdrl_jax.auxiliary import update_aux
+from fdrl_jax.config import Config, local_steps
+from fdrl_jax.replay import Batch, ReplayBuffer, replay_add, replay_init, replay_sample
+from fdrl_jax.strategies.base import Strategy
+from fdrl_jax.td3 import TD3, AgentState, SparseNet, init_agent, make_td3, update_actor, update_critic, update_targets
+
+
+@struct.dataclass
+class ClientState:
+    agent: AgentState
+    buffer: ReplayBuffer
+    env: EpisodeState
+    centre: Any  # the client's physical-parameter centre scales
+    fed: Any  # the strategy's per-client state
+    key: jax.Array
+    episode_return: jax.Array  # running return of the current training episode
+
+
+# Per-step training metrics; each is averaged over the steps where its flag (same name + "_n") is 1.
+METRIC_NAMES = ("critic_loss", "q", "actor_loss", "aux_l1", "aux_l2", "aux_j1", "aux_j2", "episode_return")
+
+
+class ClientFns(NamedTuple):
+    td3: TD3
+    init: Callable[[jax.Array, jax.Array, jax.Array], ClientState]
+    step: Callable[[ClientState, jax.Array], tuple[ClientState, dict]]
+    local_phase: Callable[[ClientState, jax.Array], tuple[ClientState, dict]]
+
+
+def _zeros_metrics() -> dict:
+    out = {}
+    for name in METRIC_NAMES:
+        out[name] = jnp.zeros(())
+        out[name + "_n"] = jnp.zeros(())
+    return out
+
+
+def _record(metrics: dict, values: dict) -> dict:
+    metrics = dict(metrics)
+    for name, v in values.items():
+        if name in METRIC_NAMES:
+            metrics[name] = jnp.asarray(v, jnp.float32)
+            metrics[name + "_n"] = jnp.ones(())
+    return metrics
+
+
+def drop_grow_agent(agent: AgentState, key: jax.Array, fraction: jax.Array) -> AgentState:
+    """Drop/grow every sparse network of the agent; Adam moments reset at the changed positions;
+    targets gated by the new masks."""
+
+    def one(net: SparseNet | None, k) -> SparseNet | None:
+        if net is None:
+            return None
+        params, masks, changed = sparse.drop_grow(k, net.params, net.masks, fraction)
+        keep = jax.tree.map(jnp.logical_not, changed)
+        opt_state = sparse.reset_moments(net.opt_state, params, keep)
+        return SparseNet({"params": params, "masks": masks}, opt_state)
+
+    ka, kc, kx = jax.random.split(key, 3)
+    actor, critic, aux = one(agent.actor, ka), one(agent.critic, kc), one(agent.aux, kx)
+    return agent.replace(
+        actor=actor,
+        critic=critic,
+        aux=aux,
+        actor_target=sparse.apply_masks(agent.actor_target, actor.masks),
+        critic_target=sparse.apply_masks(agent.critic_target, critic.masks),
+    )
+
+
+def make_client_update(config: Config, env: DynamicEnv, strategy: Strategy) -> ClientFns:
+    t_cfg, s_cfg = config.td3, config.sparse
+    td3 = make_td3(config, env.obs_dim, env.act_dim, env.max_action)
+    n_local = local_steps(config)
+    total_steps = config.rounds * n_local
+    capacity = min(t_cfg.buffer_size, total_steps)
+    warmup, delay = t_cfg.warmup_steps, t_cfg.policy_delay
+    max_a = env.max_action
+
+    def init(weight_key: jax.Array, client_key: jax.Array, centre_key: jax.Array) -> ClientState:
+        k_mask, k_env, k_state = jax.random.split(client_key, 3)
+        centre = env.sample_centre(centre_key)
+        return ClientState(
+            agent=init_agent(td3, weight_key, k_mask),
+            buffer=replay_init(capacity, env.obs_dim, env.act_dim),
+            env=env.reset(k_env, centre),
+            centre=centre,
+            fed=strategy.init_client(),
+            key=k_state,
+            episode_return=jnp.zeros(()),
+        )
+
+    def learn(agent: AgentState, buffer: ReplayBuffer, fed, key, u, metrics):
+        k_b, k_aux_b, k_c, k_aux, k_dg = jax.random.split(key, 5)
+        batch = replay_sample(buffer, k_b, t_cfg.batch_size)
+        agent, info = update_critic(td3, agent, batch, k_c)
+        metrics = _record(metrics, info)
+
+        def actor_phase(operand):
+            agent, metrics = operand
+            extra = None
+            if strategy.actor_terms is not None:
+                extra = lambda p: strategy.actor_terms(fed, td3, p, agent.actor.masks, batch)
+            agent, info = update_actor(td3, agent, batch, extra)
+            if config.am:
+                aux_batch = replay_sample(buffer, k_aux_b, t_cfg.batch_size)
+                agent, aux_info = update_aux(td3, agent, batch, aux_batch, k_aux)
+                info = {**info, **aux_info}
+            return update_targets(td3, agent), _record(metrics, info)
+
+        agent, metrics = jax.lax.cond((u + 1) % delay == 0, actor_phase, lambda o: o, (agent, metrics))
+        if config.st and s_cfg.sparsity > 0 and s_cfg.drop_fraction > 0:
+            fraction = sparse.drop_fraction_at(s_cfg.drop_fraction, s_cfg.drop_schedule, u, total_steps - warmup)
+            agent = jax.lax.cond(
+                (u + 1) % s_cfg.topology_interval == 0,
+                lambda a: drop_grow_agent(a, k_dg, fraction),
+                lambda a: a,
+                agent,
+            )
+        return agent, metrics
+
+    def step(client: ClientState, t: jax.Array) -> tuple[ClientState, dict]:
+        """One env step and (after warm-up) one gradient update. `t`: global env-step index (unbatched)."""
+        key, k_noise, k_rand, k_env, k_learn = jax.random.split(client.key, 5)
+        obs = client.env.obs
+        a_pi, _ = td3.actor.apply(client.agent.actor.variables, obs)
+        explore = jnp.clip(a_pi + t_cfg.exploration_noise * max_a * jax.random.normal(k_noise, a_pi.shape), -max_a, max_a)
+        random = jax.random.uniform(k_rand, a_pi.shape, minval=-max_a, maxval=max_a)
+        action = jnp.where(t < warmup, random, explore)
+        env_state, res = env.step(k_env, client.env, action, client.centre)
+        transition = Batch(obs, action, res.reward, res.next_obs, res.terminated.astype(jnp.float32))
+        buffer = replay_add(client.buffer, transition)
+        ep_return = client.episode_return + res.reward
+        done = res.terminated | res.truncated
+
+        metrics = _zeros_metrics()
+        metrics = jax.tree.map(
+            lambda old, new: jnp.where(done, new, old),
+            metrics,
+            _record(metrics, {"episode_return": ep_return}),
+        )
+        agent, metrics = jax.lax.cond(
+            t >= warmup,
+            lambda op: learn(op[0], buffer, client.fed, k_learn, t - warmup, op[1]),
+            lambda op: op,
+            (client.agent, metrics),
+        )
+        client = client.replace(
+            agent=agent,
+            buffer=buffer,
+            env=env_state,
+            key=key,
+            episode_return=jnp.where(done, 0.0, ep_return),
+        )
+        return client, metrics
+
+    def local_phase(client: ClientState, t0: jax.Array) -> tuple[ClientState, dict]:
+        """N_c local steps from global step t0 (a `lax.scan`); metrics averaged over the steps."""
+        client, per_step = jax.lax.scan(step, client, t0 + jnp.arange(n_local))
+        out = {}
+        for name in METRIC_NAMES:
+            n = jnp.sum(per_step[name + "_n"])
+            out[name] = jnp.sum(per_step[name] * per_step[name + "_n"]) / jnp.maximum(n, 1.0)
+            out[name + "_n"] = n
+        return client, out
+
+    return ClientFns(td3, init, step, local_phase)

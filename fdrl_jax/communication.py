@@ -1,0 +1,41 @@
+"""Honest communication accounting: bytes of a payload, dense and in a sparse encoding.
+
+Dense: every entry at its dtype. Sparse: for each masked kernel, the active values plus their positions,
+as whichever is smaller of a bitmask (n/8 bytes) or index list (2 bytes an index up to 65,536 entries,
+4 above); unmasked leaves (biases, distillation targets, ...) are sent dense in both encodings.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import traverse_util
+
+from fdrl_jax.strategies.base import is_network
+
+
+def _dense_bytes(tree) -> int:
+    return sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(tree))
+
+
+def payload_bytes(payload: dict) -> tuple[jax.Array, jax.Array]:
+    """(dense bytes, sparse-encoded bytes) of one client's payload. Traced: counts come from the masks."""
+    dense, sparse = 0, jnp.zeros((), jnp.float32)
+    for entry in payload.values():
+        if not is_network(entry):
+            dense += _dense_bytes(entry)
+            sparse = sparse + _dense_bytes(entry)
+            continue
+        params = traverse_util.flatten_dict(entry["params"])
+        masks = traverse_util.flatten_dict(entry["masks"])
+        for path, p in params.items():
+            dense += p.size * p.dtype.itemsize
+            if path not in masks:
+                sparse = sparse + p.size * p.dtype.itemsize
+                continue
+            nnz = jnp.sum(masks[path]).astype(jnp.float32)
+            per_layer = p.shape[-2] * p.shape[-1]
+            index_bytes = 2 if per_layer <= 65536 else 4
+            layers = p.size // per_layer
+            positions = jnp.minimum(layers * -(-per_layer // 8), nnz * index_bytes)
+            sparse = sparse + nnz * p.dtype.itemsize + positions
+    return jnp.asarray(dense, jnp.float32), sparse

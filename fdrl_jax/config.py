@@ -1,0 +1,181 @@
+"""Run configuration: typed, immutable, validated in Python before anything is traced.
+
+Every field that a user may get wrong is checked by `validate`, which raises `ConfigError` naming the
+field and what is allowed. The CLI turns that into a one-line message and exit status 2.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+
+class ConfigError(ValueError):
+    """A configuration value outside what is allowed; the message names the field."""
+
+    def __init__(self, field_name: str, message: str):
+        self.field = field_name
+        super().__init__(f"{field_name}: {message}")
+
+
+@dataclass(frozen=True)
+class TD3Config:
+    """TD3 (Fujimoto et al. 2018) defaults; paper Eq. 1-3."""
+
+    hidden: int = 256
+    batch_size: int = 256
+    # None = the task's default (envs.Task.td3_defaults), else TD3's: lr 3e-4, gamma 0.99
+    actor_lr: float | None = None
+    critic_lr: float | None = None
+    gamma: float | None = None
+    tau: float = 0.005
+    policy_noise: float = 0.2  # times max_action
+    noise_clip: float = 0.5  # times max_action
+    policy_delay: int = 2
+    exploration_noise: float = 0.1  # times max_action
+    warmup_steps: int = 1000  # uniform random actions, no updates, per client
+    buffer_size: int = 1_000_000  # capped at the run's steps per client
+
+
+@dataclass(frozen=True)
+class SparseConfig:
+    """Sparse training (ST), design.md §2.3. Active only when the run's `st` switch is on."""
+
+    sparsity: float = 0.5  # S; ER with xi = (1 - S) * hidden / 2
+    topology_interval: int = 1000  # gradient steps between drop/grow
+    drop_fraction: float = 0.1
+    drop_schedule: str = "constant"  # constant | cosine
+    prune: str = "layer"  # layer | global top-k after aggregation
+    average: str = "mean"  # mean (zeros included, the paper's) | holders (mean over clients holding a weight)
+
+
+@dataclass(frozen=True)
+class AuxConfig:
+    """Auxiliary model (AM), paper Eq. 4-9, design.md §2.2. Active only when the run's `am` switch is on."""
+
+    lr: float = 3e-4
+    step_size: float | None = None  # alpha_aux of the differentiable actor step; None = the actor's lr
+    l1: str = "td"  # td (aux model's own TD loss) | literal (Eq. 7 as printed: zero gradient for the aux model)
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    spread: float = 0.5  # per-client physical parameters within ±spread of nominal
+    fluctuation: float = 0.1  # per-episode re-draw around the client's centre (clipped to ±spread)
+    eval_episodes: int = 1  # per client per round, deterministic global actor
+
+
+@dataclass(frozen=True)
+class Config:
+    task: str = "pendulum"
+    method: str = "qavg"  # base federated strategy or a paper label (Ours+QAvg, ST+QAvg, AM+QAvg)
+    st: bool = True  # sparse training switch
+    am: bool = True  # auxiliary model switch
+    clients: int = 5
+    rounds: int | None = None  # None = the task's default
+    local_steps: int | None = None  # env steps per client per round (N_c); None = the task's default
+    seeds: int = 1  # runs batched as an outer vmapped axis
+    seed: int = 0
+    chunk_rounds: int = 10  # rounds per jitted call
+    td3: TD3Config = field(default_factory=TD3Config)
+    sparse: SparseConfig = field(default_factory=SparseConfig)
+    aux: AuxConfig = field(default_factory=AuxConfig)
+    env: EnvConfig = field(default_factory=EnvConfig)
+
+    def replace(self, **changes: Any) -> "Config":
+        return dataclasses.replace(self, **changes)
+
+    @property
+    def label(self) -> str:
+        """The paper's label: X, ST+X, AM+X or Ours+X."""
+        prefix = {(True, True): "Ours+", (True, False): "ST+", (False, True): "AM+", (False, False): ""}
+        return prefix[(self.st, self.am)] + self.method
+
+    @property
+    def effective_sparsity(self) -> float:
+        return self.sparse.sparsity if self.st else 0.0
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+TD3_DEFAULTS = {"actor_lr": 3e-4, "critic_lr": 3e-4, "gamma": 0.99}
+METHOD_ALIASES = {"fedavg": "qavg", "qavg": "qavg"}
+PREFIXES = {"ours": (True, True), "st": (True, False), "am": (False, True)}
+
+
+def parse_method(label: str) -> tuple[str, bool | None, bool | None]:
+    """'Ours+QAvg' -> ('qavg', True, True); 'FedAvg' -> ('qavg', None, None) (switches left as set)."""
+    parts = label.strip().lower().split("+")
+    base = parts[-1]
+    if base not in METHOD_ALIASES:
+        allowed = ", ".join(sorted(METHOD_ALIASES))
+        raise ConfigError("method", f"unknown method {label!r}; allowed: {allowed}, optionally prefixed by Ours+, ST+ or AM+")
+    if len(parts) == 1:
+        return METHOD_ALIASES[base], None, None
+    if len(parts) != 2 or parts[0] not in PREFIXES:
+        raise ConfigError("method", f"unknown prefix in {label!r}; allowed prefixes: Ours+, ST+, AM+")
+    st, am = PREFIXES[parts[0]]
+    return METHOD_ALIASES[base], st, am
+
+
+def _check(cond: bool, name: str, message: str) -> None:
+    if not cond:
+        raise ConfigError(name, message)
+
+
+def _choice(value: str, name: str, allowed: tuple[str, ...]) -> None:
+    _check(value in allowed, name, f"got {value!r}; allowed: {', '.join(allowed)}")
+
+
+def validate(config: Config) -> Config:
+    """Check every field; return the config with the method label normalised."""
+    from envs import TASKS  # local: envs imports nothing from here
+
+    _check(config.task in TASKS, "task", f"unknown task {config.task!r}; allowed: {', '.join(sorted(TASKS))}")
+    task = TASKS[config.task]
+    resolved = {n: task.td3_defaults.get(n, TD3_DEFAULTS[n]) for n in TD3_DEFAULTS if getattr(config.td3, n) is None}
+    config = config.replace(td3=dataclasses.replace(config.td3, **resolved), rounds=task.default_rounds if config.rounds is None else config.rounds)
+    base, st, am = parse_method(config.method)
+    config = config.replace(method=base, st=config.st if st is None else st, am=config.am if am is None else am)
+    _check(config.clients >= 1, "clients", f"got {config.clients}; must be an integer >= 1")
+    _check(config.rounds >= 1, "rounds", f"got {config.rounds}; must be an integer >= 1")
+    _check(config.seeds >= 1, "seeds", f"got {config.seeds}; must be an integer >= 1")
+    _check(config.chunk_rounds >= 1, "chunk_rounds", f"got {config.chunk_rounds}; must be an integer >= 1")
+    if config.local_steps is not None:
+        _check(config.local_steps >= 1, "local_steps", f"got {config.local_steps}; must be an integer >= 1")
+    t = config.td3
+    _check(t.hidden >= 1, "td3.hidden", f"got {t.hidden}; must be an integer >= 1")
+    _check(t.batch_size >= 1, "td3.batch_size", f"got {t.batch_size}; must be an integer >= 1")
+    for name in ("actor_lr", "critic_lr"):
+        _check(getattr(t, name) > 0, f"td3.{name}", f"got {getattr(t, name)}; must be > 0")
+    _check(0 <= t.gamma <= 1, "td3.gamma", f"got {t.gamma}; must be in [0, 1]")
+    _check(0 < t.tau <= 1, "td3.tau", f"got {t.tau}; must be in (0, 1]")
+    for name in ("policy_noise", "noise_clip", "exploration_noise"):
+        _check(getattr(t, name) >= 0, f"td3.{name}", f"got {getattr(t, name)}; must be >= 0")
+    _check(t.policy_delay >= 1, "td3.policy_delay", f"got {t.policy_delay}; must be an integer >= 1")
+    _check(t.warmup_steps >= 1, "td3.warmup_steps", f"got {t.warmup_steps}; must be an integer >= 1")
+    _check(t.buffer_size >= 1, "td3.buffer_size", f"got {t.buffer_size}; must be an integer >= 1")
+    s = config.sparse
+    _check(0 <= s.sparsity < 1, "sparse.sparsity", f"got {s.sparsity}; must be in [0, 1)")
+    _check(s.topology_interval >= 1, "sparse.topology_interval", f"got {s.topology_interval}; must be an integer >= 1")
+    _check(0 <= s.drop_fraction <= 1, "sparse.drop_fraction", f"got {s.drop_fraction}; must be in [0, 1]")
+    _choice(s.drop_schedule, "sparse.drop_schedule", ("constant", "cosine"))
+    _choice(s.prune, "sparse.prune", ("layer", "global"))
+    _choice(s.average, "sparse.average", ("mean", "holders"))
+    a = config.aux
+    _check(a.lr > 0, "aux.lr", f"got {a.lr}; must be > 0")
+    if a.step_size is not None:
+        _check(a.step_size >= 0, "aux.step_size", f"got {a.step_size}; must be >= 0")
+    _choice(a.l1, "aux.l1", ("td", "literal"))
+    e = config.env
+    _check(0 <= e.spread < 1, "env.spread", f"got {e.spread}; must be in [0, 1)")
+    _check(e.fluctuation >= 0, "env.fluctuation", f"got {e.fluctuation}; must be >= 0")
+    _check(e.eval_episodes >= 1, "env.eval_episodes", f"got {e.eval_episodes}; must be an integer >= 1")
+    return config
+
+
+def local_steps(config: Config) -> int:
+    from envs import TASKS
+
+    return config.local_steps or TASKS[config.task].default_local_steps

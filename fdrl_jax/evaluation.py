@@ -1,0 +1,31 @@
+"""Evaluation of a deterministic actor on one client's environment (design.md §2.4)."""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from envs.dynamic import DynamicEnv
+from fdrl_jax.td3 import TD3
+
+
+def evaluate(td3: TD3, env: DynamicEnv, actor_variables: dict, centre, key: jax.Array, episodes: int) -> jax.Array:
+    """Mean undiscounted return of `episodes` full episodes (until termination or the time limit), each
+    with physics freshly drawn around the client's centre."""
+
+    def episode(k):
+        k_reset, k_steps = jax.random.split(k)
+        state = env.reset(k_reset, centre)
+
+        def body(carry, k_step):
+            state, ret, alive = carry
+            action, _ = td3.actor.apply(actor_variables, state.obs)
+            new_state, res = env.step(k_step, state, action, centre)
+            ret = ret + jnp.where(alive, res.reward, 0.0)
+            alive = alive & ~(res.terminated | res.truncated)
+            return (new_state, ret, alive), None
+
+        init = (state, jnp.zeros(()), jnp.ones((), bool))
+        (_, ret, _), _ = jax.lax.scan(body, init, jax.random.split(k_steps, env.max_episode_steps))
+        return ret
+
+    return jnp.mean(jax.vmap(episode)(jax.random.split(key, episodes)))

@@ -1,0 +1,76 @@
+"""The strategy interface: a federated method as a small set of pure functions.
+
+Per-client functions (`init_client`, `actor_terms`, `upload`, `download`) are written for one client and
+vmapped over the clients axis by the round; `aggregate` sees payloads stacked on that axis (leading K)
+and is written as reductions over it, so the axis can later be sharded across devices.
+
+A *payload* is a dict; entries that are Flax variables `{"params", "masks"}` are sparse networks (ST
+prunes them after aggregation and communication counts them in a sparse encoding).
+"""
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import traverse_util
+
+Tree = Any
+
+
+class Strategy(NamedTuple):
+    """A federated method.
+
+    init_server(clients) -> server state, from the initial clients (leading K axis).
+    init_client() -> per-client strategy state (e.g. FedKL's beta/sigma), vmapped.
+    actor_terms(fed, td3, actor_params, actor_masks, batch) -> (extra actor loss, info), or None.
+    upload(client) -> payload of one client.
+    aggregate(server, payloads (K, ...), weights (K,)) -> (server, global payload).
+    commit(server, global payload) -> server: records the final global payload (after ST's pruning).
+    download(client, global payload, server) -> client.
+    eval_actor(server, clients) -> actor variables with leading K: what each client's env evaluates.
+    weights(clients) -> (K,) aggregation weights.
+    """
+
+    name: str
+    init_server: Callable[[Any], Any]
+    upload: Callable[[Any], dict]
+    aggregate: Callable[[Any, dict, jax.Array], tuple[Any, dict]]
+    download: Callable[[Any, dict, Any], Any]
+    eval_actor: Callable[[Any, Any], dict]
+    weights: Callable[[Any], jax.Array]
+    commit: Callable[[Any, dict], Any] = lambda server, global_payload: server
+    init_client: Callable[[], Any] = lambda: None
+    actor_terms: Callable | None = None
+    doc: dict = {}
+
+
+def is_network(entry: Any) -> bool:
+    return isinstance(entry, dict) and set(entry) == {"params", "masks"}
+
+
+def uniform_weights(clients: Any) -> jax.Array:
+    k = jax.tree.leaves(clients)[0].shape[0]
+    return jnp.full((k,), 1.0 / k)
+
+
+def average_network(variables: dict, weights: jax.Array, mode: str = "mean") -> dict:
+    """Weighted average of stacked network variables (leading K).
+
+    mode "mean": sum_k w_k theta_k with zeros included (the paper's plain mean);
+    "holders": per entry, the weighted mean over the clients whose mask holds it.
+    The aggregate's mask is the union of the clients' masks (ST prunes it back to the budgets)."""
+    w = weights / jnp.sum(weights)
+    bcast = lambda x: w.reshape((-1,) + (1,) * (x.ndim - 1)).astype(x.dtype)
+    masks = jax.tree.map(lambda m: jnp.any(m, axis=0), variables["masks"])
+    summed = jax.tree.map(lambda p: jnp.sum(bcast(p) * p, axis=0), variables["params"])
+    if mode == "holders":
+        flat_sum, flat_masks = traverse_util.flatten_dict(summed), traverse_util.flatten_dict(variables["masks"])
+        for path, m in flat_masks.items():
+            mf = m.astype(flat_sum[path].dtype)
+            held = jnp.sum(bcast(mf) * mf, axis=0)
+            flat_sum[path] = jnp.where(held > 0, flat_sum[path] / jnp.where(held > 0, held, 1.0), 0.0)
+        summed = traverse_util.unflatten_dict(flat_sum)
+    elif mode != "mean":
+        raise ValueError(f"average: got {mode!r}; allowed: mean, holders")
+    return {"params": summed, "masks": masks}

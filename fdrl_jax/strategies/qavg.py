@@ -1,0 +1,60 @@
+"""QAvg (Jin et al., AISTATS 2022; deep version DDPGAvg) = FedAvg of actor and critics.
+
+Every round the clients upload actor and both critics; the server averages them with uniform weights
+1/K [code]; clients restart from the average and reset their targets to the averaged online networks
+[code]. No server state beyond the last global model, no client loss term. Replay buffers and Adam
+states are kept across rounds [ours; Jin's code rebuilt the buffers]. The auxiliary model stays local.
+"""
+from __future__ import annotations
+
+import jax
+
+from fdrl_jax.strategies.base import Strategy, average_network, uniform_weights
+
+
+def make_qavg(average: str = "mean") -> Strategy:
+    def upload(client):
+        return {"actor": client.agent.actor.variables, "critic": client.agent.critic.variables}
+
+    def init_server(clients):
+        first = jax.tree.map(lambda x: x[0], jax.vmap(upload)(clients))
+        return {"global": first}
+
+    def aggregate(server, payloads, weights):
+        global_payload = {name: average_network(v, weights, average) for name, v in payloads.items()}
+        return server, global_payload
+
+    def download(client, global_payload, server):
+        agent = client.agent
+        actor = agent.actor.replace(variables=global_payload["actor"])
+        critic = agent.critic.replace(variables=global_payload["critic"])
+        agent = agent.replace(
+            actor=actor,
+            critic=critic,
+            actor_target=global_payload["actor"]["params"],
+            critic_target=global_payload["critic"]["params"],
+        )
+        return client.replace(agent=agent)
+
+    def eval_actor(server, clients):
+        k = uniform_weights(clients).shape[0]
+        return jax.tree.map(lambda x: jax.numpy.broadcast_to(x, (k,) + x.shape), server["global"]["actor"])
+
+    return Strategy(
+        name="qavg",
+        init_server=init_server,
+        upload=upload,
+        aggregate=aggregate,
+        download=download,
+        eval_actor=eval_actor,
+        commit=lambda server, global_payload: {"global": global_payload},
+        weights=uniform_weights,
+        doc={
+            "weights": "uniform 1/K [code]",
+            "targets": "reset to the averaged online networks [code]",
+            "replay": "kept across rounds [ours]",
+            "adam": "local Adam states kept across rounds [ours]",
+            "aux_model": "local, never uploaded [ours]",
+            "average": average,
+        },
+    )

@@ -1,0 +1,65 @@
+"""The ST switch on the server side: wraps any strategy so that every sparse network of the aggregate
+is pruned back to the clients' layer budgets by top-k magnitude, and clients that adopt a new mask
+have their Adam moments reset where the mask changed (design.md §2.3)."""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from fdrl_jax import sparse
+from fdrl_jax.strategies.base import Strategy, is_network
+from fdrl_jax.td3 import AgentState, SparseNet
+
+
+def budgets_from(masks_stacked) -> dict:
+    """Per-layer budgets k_l: the clients' (equal) active counts, rounded mean over the clients axis."""
+    counts = sparse.layer_counts(masks_stacked)
+    return jax.tree.map(lambda c: jnp.round(jnp.mean(c.astype(jnp.float32), axis=0)).astype(jnp.int32), counts)
+
+
+def prune_payload(payload: dict, budget_source: dict, mode: str) -> dict:
+    out = dict(payload)
+    for name, entry in payload.items():
+        if is_network(entry) and name in budget_source:
+            params, masks = sparse.prune(entry["params"], entry["masks"], budget_source[name], mode)
+            out[name] = {"params": params, "masks": masks}
+    return out
+
+
+def with_sparse_training(strategy: Strategy, prune_mode: str = "layer") -> Strategy:
+    def aggregate(server, payloads, weights):
+        server, global_payload = strategy.aggregate(server, payloads, weights)
+        budgets = {n: budgets_from(e["masks"]) for n, e in payloads.items() if is_network(e)}
+        global_payload = prune_payload(global_payload, budgets, prune_mode)
+        return server, global_payload
+
+    def download(client, global_payload, server):
+        before = client.agent
+        client = strategy.download(client, global_payload, server)
+        return client.replace(agent=resync_masks(before, client.agent))
+
+    return strategy._replace(
+        name=f"st+{strategy.name}",
+        aggregate=aggregate,
+        download=download,
+        doc={**strategy.doc, "st_prune": prune_mode},
+    )
+
+
+def resync_masks(before: AgentState, after: AgentState) -> AgentState:
+    """After adopting downloaded masks: Adam moments to 0 wherever a network's mask changed, and the
+    targets gated by the new masks."""
+
+    def fix(old: SparseNet | None, new: SparseNet | None):
+        if new is None:
+            return None
+        keep = jax.tree.map(jnp.equal, old.masks, new.masks)
+        return new.replace(opt_state=sparse.reset_moments(new.opt_state, new.params, keep))
+
+    return after.replace(
+        actor=fix(before.actor, after.actor),
+        critic=fix(before.critic, after.critic),
+        aux=fix(before.aux, after.aux),
+        actor_target=sparse.apply_masks(after.actor_target, after.actor.masks),
+        critic_target=sparse.apply_masks(after.critic_target, after.critic.masks),
+    )

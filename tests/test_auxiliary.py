@@ -1,0 +1,89 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.flatten_util import ravel_pytree
+
+from fdrl_jax.auxiliary import aux_actor_step, aux_loss, update_aux
+from fdrl_jax.config import AuxConfig, TD3Config
+from fdrl_jax.replay import Batch
+from fdrl_jax.td3 import actor_loss, init_agent, make_td3, td_target
+from tests.helpers import small_config
+
+
+def _batch(key, n):
+    k = jax.random.split(key, 4)
+    return Batch(jax.random.normal(k[0], (n, 3)), jax.random.uniform(k[1], (n, 1), minval=-2, maxval=2),
+                 jax.random.normal(k[2], (n,)), jax.random.normal(k[3], (n, 3)), jnp.zeros(n))
+
+
+def _setup(l1="td", step_size=0.05):
+    config = small_config(td3=TD3Config(hidden=6, batch_size=5, warmup_steps=5),
+                          aux=AuxConfig(l1=l1, step_size=step_size))
+    td3 = make_td3(config, 3, 1, 2.0)
+    agent = init_agent(td3, jax.random.key(0), jax.random.key(1))
+    # nonzero aux biases so that no ReLU sits exactly at a kink
+    agent = agent.replace(aux=agent.aux.with_params(jax.tree.map(lambda x: x + 0.05, agent.aux.params)))
+    return td3, agent, _batch(jax.random.key(2), 5), _batch(jax.random.key(3), 5)
+
+
+@pytest.mark.parametrize("l1", ["td", "literal"])
+def test_meta_gradient_matches_central_finite_differences_float64(l1):
+    with jax.enable_x64(True):
+        td3, agent, batch, aux_batch = _setup(l1)
+        agent = jax.tree.map(lambda x: x.astype(jnp.float64) if jnp.issubdtype(x.dtype, jnp.floating) else x, agent)
+        batch = jax.tree.map(lambda x: x.astype(jnp.float64), batch)
+        aux_batch = jax.tree.map(lambda x: x.astype(jnp.float64), aux_batch)
+        j1 = actor_loss(td3, agent.actor.params, agent.actor.masks, agent.critic.variables, aux_batch.obs)
+        y = td_target(td3, agent, aux_batch, jax.random.key(4))
+        flat, unravel = ravel_pytree(agent.aux.params)
+        f = jax.jit(lambda v: aux_loss(td3, unravel(v), agent, batch, aux_batch, j1, y)[0])
+        grad = jax.grad(f)(flat)
+        eps = 1e-6
+        basis = jnp.eye(flat.size, dtype=jnp.float64)
+        fd = jax.vmap(lambda e: (f(flat + eps * e) - f(flat - eps * e)) / (2 * eps))(basis)
+        # only active (masked-in) aux weights and all biases can have a gradient
+        assert float(jnp.linalg.norm(grad)) > 0
+        rel = float(jnp.linalg.norm(grad - fd) / jnp.linalg.norm(fd))
+        assert rel < 1e-5, rel
+        # the meta-gradient is second order: L2's gradient is nonzero although theta-hat enters L2 only
+        # through the auxiliary actor step
+        if l1 == "literal":
+            assert float(jnp.linalg.norm(grad)) > 1e-8
+
+
+def test_aux_update_actor_keeps_theta_bar_and_aux_model_moves():
+    td3, agent, batch, aux_batch = _setup()
+    expected_actor = aux_actor_step(td3, agent.aux.variables, agent.actor.variables, batch)
+    new, info = update_aux(td3, agent, batch, aux_batch, jax.random.key(7))
+    for a, b in zip(jax.tree.leaves(new.actor.params), jax.tree.leaves(expected_actor)):
+        np.testing.assert_array_equal(a, b)
+    moved = [float(jnp.abs(a - b).max()) for a, b in zip(jax.tree.leaves(new.aux.params), jax.tree.leaves(agent.aux.params))]
+    assert max(moved) > 0
+    assert -1.0 <= float(info["aux_l2"]) <= 1.0
+    assert float(info["aux_l2"]) == pytest.approx(float(jnp.tanh(info["aux_j2"] - info["aux_j1"])), rel=1e-5)
+    # masks untouched, actor still masked
+    for m_new, m_old in zip(jax.tree.leaves(new.aux.masks), jax.tree.leaves(agent.aux.masks)):
+        np.testing.assert_array_equal(m_new, m_old)
+
+
+def test_aux_actor_step_is_gradient_ascent_on_the_aux_output():
+    td3, agent, batch, _ = _setup(step_size=1e-3)
+
+    def aux_value(actor_params):
+        _, phi = td3.actor.apply({"params": actor_params, "masks": agent.actor.masks}, batch.obs)
+        return jnp.mean(td3.aux.apply(agent.aux.variables, phi, batch.obs, batch.action))
+
+    stepped = aux_actor_step(td3, agent.aux.variables, agent.actor.variables, batch)
+    assert float(aux_value(stepped)) > float(aux_value(agent.actor.params))
+    # the head is not part of phi: it gets no auxiliary gradient
+    head = ("SparseMLP_0", "SparseDense_2")
+    np.testing.assert_array_equal(stepped[head[0]][head[1]]["kernel"], agent.actor.params[head[0]][head[1]]["kernel"])
+
+
+def test_literal_l1_is_zero():
+    td3, agent, batch, aux_batch = _setup("literal")
+    j1 = actor_loss(td3, agent.actor.params, agent.actor.masks, agent.critic.variables, aux_batch.obs)
+    y = td_target(td3, agent, aux_batch, jax.random.key(4))
+    _, (_, info) = aux_loss(td3, agent.aux.params, agent, batch, aux_batch, j1, y)
+    assert float(info["aux_l1"]) == 0.0

@@ -1,0 +1,78 @@
+import json
+import subprocess
+import sys
+
+import pytest
+
+from experiments.cli import main
+from fdrl_jax.config import Config, ConfigError, parse_method, validate
+
+
+@pytest.mark.parametrize(
+    "argv,needle",
+    [
+        (["--task", "nope"], "task: unknown task 'nope'; allowed: cartpole, pendulum"),
+        (["--method", "fedprox"], "method: unknown method 'fedprox'"),
+        (["--sparse.sparsity", "1.0"], "sparse.sparsity: got 1.0; must be in [0, 1)"),
+        (["--sparse.sparsity", "-0.1"], "sparse.sparsity: got -0.1; must be in [0, 1)"),
+        (["--clients", "0"], "clients: got 0; must be an integer >= 1"),
+        (["--clients", "abc"], "argument --clients: expected an integer, got 'abc'"),
+        (["--aux.l1", "both"], "aux.l1: got 'both'; allowed: td, literal"),
+        (["--bogus"], "unrecognized arguments: --bogus"),
+    ],
+)
+def test_bad_arguments_exit_2_with_one_line(tmp_path, capsys, argv, needle):
+    with pytest.raises(SystemExit) as exc:
+        code = main(["run", "--out", str(tmp_path), *argv])
+        raise SystemExit(code)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and needle in err, err
+    assert not any(tmp_path.iterdir())  # nothing written
+
+
+def test_paper_labels_parse():
+    assert parse_method("Ours+QAvg") == ("qavg", True, True)
+    assert parse_method("ST+FedAvg") == ("qavg", True, False)
+    assert parse_method("am+qavg") == ("qavg", False, True)
+    assert parse_method("QAvg") == ("qavg", None, None)
+    c = validate(Config(method="AM+QAvg"))
+    assert (c.method, c.st, c.am, c.label) == ("qavg", False, True, "AM+qavg")
+    with pytest.raises(ConfigError, match="prefix"):
+        parse_method("Mine+QAvg")
+
+
+def test_task_defaults_resolved():
+    c = validate(Config())
+    assert c.rounds == 60 and c.td3.gamma == 0.98 and c.td3.actor_lr == 1e-3
+    c = validate(Config(task="cartpole", rounds=7))
+    assert c.rounds == 7
+
+
+def test_small_run_writes_config_metrics_and_summary(tmp_path):
+    argv = ["run", "--out", str(tmp_path), "--name", "r", "--rounds", "3", "--local-steps", "20", "--clients", "2",
+            "--seeds", "2", "--chunk-rounds", "2", "--td3.hidden", "16", "--td3.batch-size", "8",
+            "--td3.warmup-steps", "10", "--sparse.topology-interval", "7", "--no-progress"]
+    assert main(argv) == 0
+    run = tmp_path / "r"
+    meta = json.loads((run / "config.json").read_text())
+    assert meta["label"] == "Ours+qavg" and meta["config"]["clients"] == 2 and meta["aux_l1_reading"] == "td"
+    assert meta["sparsity"]["actor"]["SparseMLP_0/SparseDense_1/kernel"] == pytest.approx(1 - 128 / 256)
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [(r["round"], r["seed"]) for r in rows] == [(0, 0), (0, 1), (1, 0), (1, 1), (2, 0), (2, 1)]
+    for key in ("eval_return", "upload_bytes_dense", "upload_bytes_sparse", "download_bytes_dense",
+                "download_bytes_sparse", "critic_loss"):
+        assert key in rows[-1]
+    assert len(rows[0]["eval_return_clients"]) == 2
+    summary = json.loads((run / "summary.json").read_text())
+    finals = [sum(r["eval_return"] for r in rows if r["seed"] == s) / 3 for s in (0, 1)]
+    assert summary["final_return_seeds"] == pytest.approx(finals)
+    # a second run with the same name never overwrites the first
+    assert main(argv) == 0
+    assert (tmp_path / "r-1" / "summary.json").exists()
+    assert json.loads((run / "summary.json").read_text()) == summary
+
+
+def test_console_script_entry_point_help():
+    out = subprocess.run([sys.executable, "-m", "experiments.cli", "run", "--help"], capture_output=True, text=True)
+    assert out.returncode == 0 and "--sparse.sparsity" in out.stdout

@@ -1,0 +1,126 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import traverse_util
+
+from fdrl_jax import sparse
+from fdrl_jax.communication import payload_bytes
+from fdrl_jax.config import SparseConfig, TD3Config
+from fdrl_jax.round import make_chunk_fn, make_federation
+from fdrl_jax.strategies import average_network, make_strategy
+from tests.helpers import make_env, small_config
+
+
+def test_fedavg_of_hand_made_client_pytrees():
+    variables = {
+        "params": {"d": {"kernel": jnp.array([[[1.0, 0.0]], [[3.0, 4.0]], [[5.0, 8.0]]]), "bias": jnp.array([[1.0], [2.0], [6.0]])}},
+        "masks": {"d": {"kernel": jnp.array([[[True, False]], [[True, True]], [[True, True]]])}},
+    }
+    out = average_network(variables, jnp.ones(3))
+    np.testing.assert_allclose(out["params"]["d"]["kernel"], [[3.0, 4.0]])
+    np.testing.assert_allclose(out["params"]["d"]["bias"], [3.0])
+    np.testing.assert_array_equal(out["masks"]["d"]["kernel"], [[True, True]])  # union support
+    w = jnp.array([1.0, 1.0, 2.0])  # normalised to 1/4, 1/4, 1/2
+    out = average_network(variables, w)
+    np.testing.assert_allclose(out["params"]["d"]["kernel"], [[0.25 + 0.75 + 2.5, 1.0 + 4.0]])
+    out = average_network(variables, jnp.ones(3), "holders")
+    np.testing.assert_allclose(out["params"]["d"]["kernel"], [[3.0, 6.0]])  # second entry: (4 + 8) / 2
+    np.testing.assert_allclose(out["params"]["d"]["bias"], [3.0])
+
+
+def test_payload_bytes_dense_and_sparse_by_hand():
+    payload = {
+        "net": {
+            "params": {"l": {"kernel": jnp.zeros((10, 10)), "bias": jnp.zeros(10)}},
+            "masks": {"l": {"kernel": jnp.zeros((10, 10), bool).at[0, :7].set(True)}},
+        },
+        "extra": jnp.zeros(5),
+    }
+    dense, sparse_bytes = payload_bytes(payload)
+    assert float(dense) == 4 * (100 + 10 + 5)
+    # 7 values + min(bitmask 13 bytes, 7 two-byte indices = 14) + dense bias + dense extra
+    assert float(sparse_bytes) == 4 * 7 + 13 + 4 * 10 + 4 * 5
+
+
+def _run(config, rounds_per_chunk=2, seeds=1):
+    env = make_env(config)
+    fed = make_federation(config, env, make_strategy(config))
+    traces = {"chunk": 0}
+    chunk_fn = make_chunk_fn(fed.round, rounds_per_chunk, config.rounds)
+
+    def counted(state, start):
+        traces["chunk"] += 1
+        return chunk_fn(state, start)
+
+    chunk = jax.jit(jax.vmap(counted, in_axes=(0, None)), donate_argnums=0)
+    state = jax.jit(jax.vmap(fed.init))(jax.random.split(jax.random.key(config.seed), seeds))
+    metrics = []
+    for start in range(0, config.rounds, rounds_per_chunk):
+        state, m = chunk(state, start)
+        metrics.append(jax.tree.map(np.asarray, m))
+    metrics = jax.tree.map(lambda *xs: np.concatenate(xs, axis=1)[:, : config.rounds], *metrics)
+    return state, metrics, traces
+
+
+def test_round_compiles_once_over_chunks_and_st_budgets_stay_exact():
+    # 5 rounds in chunks of 2: the last chunk is partial and must reuse the same program
+    config = small_config(rounds=5, local_steps=10, seeds=2,
+                          sparse=SparseConfig(sparsity=0.5, topology_interval=3, drop_fraction=0.3))
+    state, metrics, traces = _run(config, 2, seeds=2)
+    assert traces["chunk"] == 1
+    assert metrics["eval_return"].shape == (2, 5, 3)
+    assert np.all(np.isfinite(metrics["eval_return"]))
+    xi = sparse.er_xi(0.5, config.td3.hidden)
+    clients = state.clients
+    for name in ("actor", "critic", "aux"):
+        net = getattr(clients.agent, name)
+        for path, m in traverse_util.flatten_dict(net.masks).items():
+            expected = sparse.er_count(m.shape[-2], m.shape[-1], xi)
+            counts = np.asarray(jnp.sum(m, axis=(-2, -1)))  # (runs, clients[, 2])
+            assert (counts == expected).all(), (name, path)
+            w = np.asarray(traverse_util.flatten_dict(net.params)[path])
+            assert not np.any(w[~np.asarray(m)])
+    # after download every client holds the pruned global actor (QAvg broadcasts it)
+    hidden = ("SparseMLP_0", "SparseDense_1", "kernel")
+    masks = np.asarray(traverse_util.flatten_dict(clients.agent.actor.masks)[hidden])
+    assert (masks == masks[:, :1]).all()
+    global_mask = np.asarray(traverse_util.flatten_dict(state.server["global"]["actor"]["masks"])[hidden])
+    np.testing.assert_array_equal(global_mask, masks[:, 0])
+    # aux models stay local and differ between clients
+    aux = np.asarray(traverse_util.flatten_dict(clients.agent.aux.masks)[hidden])
+    assert not (aux == aux[:, :1]).all()
+    # sparse upload is smaller than dense and constant across rounds (exact budgets)
+    up = metrics["upload_bytes_sparse"]
+    assert (up < metrics["upload_bytes_dense"]).all() and (up == up[0, 0, 0]).all()
+    # seeds differ
+    assert not np.allclose(metrics["eval_return"][0], metrics["eval_return"][1])
+
+
+def test_dense_baseline_has_full_masks_and_no_aux():
+    config = small_config(method="qavg", st=False, am=False, rounds=2)
+    state, metrics, _ = _run(config)
+    assert state.clients.agent.aux is None
+    for m in jax.tree.leaves(state.clients.agent.actor.masks):
+        assert bool(np.all(m))
+    np.testing.assert_allclose(metrics["upload_bytes_dense"], metrics["upload_bytes_dense"][0, 0, 0])
+    assert "aux_l2" in metrics and float(metrics["aux_l2_n"].sum()) == 0.0
+
+
+def test_seeds_batched_equal_separate_runs():
+    config = small_config(rounds=2)
+    _, batched, _ = _run(config, seeds=2)
+    _, single, _ = _run(config, seeds=1)
+    np.testing.assert_allclose(batched["eval_return"][0], single["eval_return"][0], rtol=2e-4, atol=1e-3)
+
+
+@pytest.mark.slow
+def test_end_to_end_learning_improves_return():
+    config = small_config(
+        task="pendulum", clients=3, rounds=30, local_steps=100, seed=1,
+        td3=TD3Config(hidden=64, batch_size=64, warmup_steps=300),
+    )
+    _, metrics, _ = _run(config, rounds_per_chunk=10)
+    curve = metrics["eval_return"][0].mean(-1)
+    early, late = curve[:5].mean(), curve[-5:].mean()
+    assert late > early + 300, (early, late)
