@@ -7,7 +7,6 @@ sparsity), metrics.jsonl (one line per round and seed), summary.json.
 from __future__ import annotations
 
 import json
-import math
 import platform
 import time
 from pathlib import Path
@@ -105,7 +104,9 @@ def run(config: Config, out_root: str | Path = "runs", name: str | None = None, 
 
     per_round = []  # (seeds,) mean eval return per round
     t_start = time.perf_counter()
-    compile_s = None
+    compiled = chunk.lower(state, 0).compile()  # compiled once; every chunk reuses it
+    compile_s = time.perf_counter() - t_start
+    steady_s = 0.0  # wall time of the chunks after the first (no warm-up effects)
     columns = [TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total} rounds"),
                TimeElapsedColumn(), TimeRemainingColumn()]
     with (out / "metrics.jsonl").open("w") as log, Progress(*columns, console=console, disable=not progress,
@@ -113,10 +114,10 @@ def run(config: Config, out_root: str | Path = "runs", name: str | None = None, 
         task = bar.add_task("training", total=config.rounds)
         for start in range(0, config.rounds, chunk_rounds):
             t0 = time.perf_counter()
-            state, metrics = chunk(state, start)
-            metrics = jax.tree.map(np.asarray, metrics)
-            if compile_s is None:
-                compile_s = time.perf_counter() - t0
+            state, metrics = compiled(state, start)
+            metrics = jax.tree.map(np.asarray, metrics)  # synchronises with the device
+            if start > 0:
+                steady_s += time.perf_counter() - t0
             for i in range(min(chunk_rounds, config.rounds - start)):
                 r = start + i
                 rows = [_round_record(metrics, i, s, r) for s in range(config.seeds)]
@@ -125,9 +126,11 @@ def run(config: Config, out_root: str | Path = "runs", name: str | None = None, 
                 ret = np.array([row["eval_return"] for row in rows])
                 per_round.append(ret)
                 up = rows[0]["upload_bytes_sparse"] / 1e3
+                critic = rows[0].get("critic_loss")
+                critic = f"{critic:8.3f}" if critic is not None else " warm-up"
                 console.print(f"round {r + 1:4d}/{config.rounds}  return {ret.mean():9.2f}"
                               + (f" ± {ret.std():.2f}" if config.seeds > 1 else "")
-                              + f"  critic {rows[0].get('critic_loss', float('nan')):8.3f}  upload {up:.1f} kB")
+                              + f"  critic {critic}  upload {up:.1f} kB")
                 bar.advance(task)
             log.flush()
     wall = time.perf_counter() - t_start
@@ -140,7 +143,11 @@ def run(config: Config, out_root: str | Path = "runs", name: str | None = None, 
         "final_return_std": float(finals.std()),
         "final_return_seeds": [float(x) for x in finals],
         "wall_seconds": wall,
-        "first_chunk_seconds": compile_s,
+        "compile_seconds": compile_s,
+        "rounds_per_second": (config.rounds - chunk_rounds) / steady_s if steady_s > 0 else None,
+        "client_updates_per_second": ((config.rounds - chunk_rounds) * local_steps(config) * config.clients
+                                      * config.seeds / steady_s) if steady_s > 0 else None,
+        "device": meta["device"],
         "rounds": config.rounds,
         "upload_bytes_dense": last["upload_bytes_dense"],
         "upload_bytes_sparse": last["upload_bytes_sparse"],
@@ -150,6 +157,8 @@ def run(config: Config, out_root: str | Path = "runs", name: str | None = None, 
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     std = f" ± {summary['final_return_std']:.2f}" if config.seeds > 1 else ""
+    speed = f"   {summary['rounds_per_second']:.2f} rounds/s" if summary["rounds_per_second"] else ""
     console.print(f"[bold]final return[/] (mean of the last {min(FINAL_WINDOW, config.rounds)} rounds): "
-                  f"{summary['final_return_mean']:.2f}{std}   wall {wall:.1f} s   → {out}")
+                  f"{summary['final_return_mean']:.2f}{std}   wall {wall:.1f} s (compile {compile_s:.1f} s){speed}"
+                  f"   → {out}")
     return summary

@@ -24,7 +24,7 @@ class TD3Config:
 
     hidden: int = 256
     batch_size: int = 256
-    # None = the task's default (envs.Task.td3_defaults), else TD3's: lr 3e-4, gamma 0.99
+    # None = the task's default (envs.Task.td3_defaults), else TD3's: lr 3e-4, gamma 0.99, warm-up 1000
     actor_lr: float | None = None
     critic_lr: float | None = None
     gamma: float | None = None
@@ -33,7 +33,7 @@ class TD3Config:
     noise_clip: float = 0.5  # times max_action
     policy_delay: int = 2
     exploration_noise: float = 0.1  # times max_action
-    warmup_steps: int = 1000  # uniform random actions, no updates, per client
+    warmup_steps: int | None = None  # uniform random actions, no updates, per client; None = task's, else 1000
     buffer_size: int = 1_000_000  # capped at the run's steps per client
 
 
@@ -54,7 +54,10 @@ class AuxConfig:
     """Auxiliary model (AM), paper Eq. 4-9, design.md §2.2. Active only when the run's `am` switch is on."""
 
     lr: float = 3e-4
-    step_size: float | None = None  # alpha_aux of the differentiable actor step; None = the actor's lr
+    # alpha_aux of the differentiable actor step; None = AUX_STEP_FRACTION x the actor's lr. The step is plain
+    # gradient ascent on the aux model's value (return scale), not an Adam step: at the actor's lr itself,
+    # AM+QAvg fell to -759 +- 143 on Pendulum against QAvg's -260 +- 72 (5 seeds); at a tenth it helps.
+    step_size: float | None = None
     l1: str = "td"  # td (aux model's own TD loss) | literal (Eq. 7 as printed: zero gradient for the aux model)
 
 
@@ -68,9 +71,10 @@ class EnvConfig:
 @dataclass(frozen=True)
 class Config:
     task: str = "pendulum"
-    method: str = "qavg"  # base federated strategy or a paper label (Ours+QAvg, ST+QAvg, AM+QAvg)
-    st: bool = True  # sparse training switch
-    am: bool = True  # auxiliary model switch
+    # a paper label: X (the plain baseline), ST+X, AM+X or Ours+X (both modules)
+    method: str = "Ours+QAvg"
+    st: bool | None = None  # sparse-training switch; None = from the label; set, it overrides a bare X
+    am: bool | None = None  # auxiliary-model switch; None = from the label
     clients: int = 5
     rounds: int | None = None  # None = the task's default
     local_steps: int | None = None  # env steps per client per round (N_c); None = the task's default
@@ -89,7 +93,7 @@ class Config:
     def label(self) -> str:
         """The paper's label: X, ST+X, AM+X or Ours+X."""
         prefix = {(True, True): "Ours+", (True, False): "ST+", (False, True): "AM+", (False, False): ""}
-        return prefix[(self.st, self.am)] + self.method
+        return prefix[(self.st, self.am)] + DISPLAY_NAMES.get(self.method, self.method)
 
     @property
     def effective_sparsity(self) -> float:
@@ -99,13 +103,16 @@ class Config:
         return dataclasses.asdict(self)
 
 
-TD3_DEFAULTS = {"actor_lr": 3e-4, "critic_lr": 3e-4, "gamma": 0.99}
+DISPLAY_NAMES = {"qavg": "QAvg"}
+AUX_STEP_FRACTION = 0.1
+TD3_DEFAULTS = {"actor_lr": 3e-4, "critic_lr": 3e-4, "gamma": 0.99, "warmup_steps": 1000}
 METHOD_ALIASES = {"fedavg": "qavg", "qavg": "qavg"}
 PREFIXES = {"ours": (True, True), "st": (True, False), "am": (False, True)}
 
 
 def parse_method(label: str) -> tuple[str, bool | None, bool | None]:
-    """'Ours+QAvg' -> ('qavg', True, True); 'FedAvg' -> ('qavg', None, None) (switches left as set)."""
+    """'Ours+QAvg' -> ('qavg', True, True); a bare 'FedAvg' -> ('qavg', None, None): the plain baseline
+    unless the st/am switches are set explicitly."""
     parts = label.strip().lower().split("+")
     base = parts[-1]
     if base not in METHOD_ALIASES:
@@ -137,7 +144,16 @@ def validate(config: Config) -> Config:
     resolved = {n: task.td3_defaults.get(n, TD3_DEFAULTS[n]) for n in TD3_DEFAULTS if getattr(config.td3, n) is None}
     config = config.replace(td3=dataclasses.replace(config.td3, **resolved), rounds=task.default_rounds if config.rounds is None else config.rounds)
     base, st, am = parse_method(config.method)
-    config = config.replace(method=base, st=config.st if st is None else st, am=config.am if am is None else am)
+    for name, from_label in (("st", st), ("am", am)):
+        explicit = getattr(config, name)
+        _check(from_label is None or explicit is None or explicit == from_label, name,
+               f"set {'on' if explicit else 'off'}, which conflicts with method {config.method!r};"
+               " use a bare method name with the switches, or a label without them")
+    config = config.replace(
+        method=base,
+        st=bool(config.st) if st is None else st,
+        am=bool(config.am) if am is None else am,
+    )
     _check(config.clients >= 1, "clients", f"got {config.clients}; must be an integer >= 1")
     _check(config.rounds >= 1, "rounds", f"got {config.rounds}; must be an integer >= 1")
     _check(config.seeds >= 1, "seeds", f"got {config.seeds}; must be an integer >= 1")
@@ -165,8 +181,10 @@ def validate(config: Config) -> Config:
     _choice(s.average, "sparse.average", ("mean", "holders"))
     a = config.aux
     _check(a.lr > 0, "aux.lr", f"got {a.lr}; must be > 0")
-    if a.step_size is not None:
-        _check(a.step_size >= 0, "aux.step_size", f"got {a.step_size}; must be >= 0")
+    if a.step_size is None:
+        config = config.replace(aux=dataclasses.replace(a, step_size=AUX_STEP_FRACTION * t.actor_lr))
+    a = config.aux
+    _check(a.step_size >= 0, "aux.step_size", f"got {a.step_size}; must be >= 0")
     _choice(a.l1, "aux.l1", ("td", "literal"))
     e = config.env
     _check(0 <= e.spread < 1, "env.spread", f"got {e.spread}; must be in [0, 1)")

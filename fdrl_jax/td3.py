@@ -88,7 +88,7 @@ def make_td3(config: Config, obs_dim: int, act_dim: int, max_action: float) -> T
         tau=t.tau,
         policy_noise=t.policy_noise,
         noise_clip=t.noise_clip,
-        aux_step_size=t.actor_lr if config.aux.step_size is None else config.aux.step_size,
+        aux_step_size=config.aux.step_size,  # resolved by validate
         aux_l1=config.aux.l1,
     )
 

@@ -37,14 +37,27 @@ def test_paper_labels_parse():
     assert parse_method("am+qavg") == ("qavg", False, True)
     assert parse_method("QAvg") == ("qavg", None, None)
     c = validate(Config(method="AM+QAvg"))
-    assert (c.method, c.st, c.am, c.label) == ("qavg", False, True, "AM+qavg")
+    assert (c.method, c.st, c.am, c.label) == ("qavg", False, True, "AM+QAvg")
     with pytest.raises(ConfigError, match="prefix"):
         parse_method("Mine+QAvg")
 
 
+def test_bare_method_is_the_plain_baseline_and_switches_compose():
+    c = validate(Config())
+    assert c.label == "Ours+QAvg" and (c.st, c.am) == (True, True)
+    c = validate(Config(method="QAvg"))
+    assert (c.st, c.am, c.label) == (False, False, "QAvg")
+    c = validate(Config(method="FedAvg", st=True))
+    assert (c.st, c.am, c.label) == (True, False, "ST+QAvg")
+    assert validate(c) == c  # a resolved config validates to itself
+    with pytest.raises(ConfigError, match="^st: set off, which conflicts with method 'Ours\\+QAvg'"):
+        validate(Config(method="Ours+QAvg", st=False))
+
+
 def test_task_defaults_resolved():
     c = validate(Config())
-    assert c.rounds == 60 and c.td3.gamma == 0.98 and c.td3.actor_lr == 1e-3
+    assert c.rounds == 60 and c.td3.gamma == 0.98 and c.td3.actor_lr == 1e-3 and c.td3.warmup_steps == 1000
+    assert c.aux.step_size == pytest.approx(1e-4)  # a tenth of the actor's lr unless set
     c = validate(Config(task="cartpole", rounds=7))
     assert c.rounds == 7
 
@@ -56,7 +69,7 @@ def test_small_run_writes_config_metrics_and_summary(tmp_path):
     assert main(argv) == 0
     run = tmp_path / "r"
     meta = json.loads((run / "config.json").read_text())
-    assert meta["label"] == "Ours+qavg" and meta["config"]["clients"] == 2 and meta["aux_l1_reading"] == "td"
+    assert meta["label"] == "Ours+QAvg" and meta["config"]["clients"] == 2 and meta["aux_l1_reading"] == "td"
     assert meta["sparsity"]["actor"]["SparseMLP_0/SparseDense_1/kernel"] == pytest.approx(1 - 128 / 256)
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert [(r["round"], r["seed"]) for r in rows] == [(0, 0), (0, 1), (1, 0), (1, 1), (2, 0), (2, 1)]
