@@ -14,11 +14,12 @@ Params = Mapping[str, jax.Array]
 PhysicsState = Any
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Task:
     """A JAX task. `reset(key, params) -> state`, `observe(state, params) -> obs`,
     `step(state, action, params) -> (state, reward, terminated)`.
 
+    Compared and hashed by identity (so a task, or a `DynamicEnv` holding it, can be a static argument).
     `varied` names the physical parameters that per-client heterogeneity scales; `nominal` holds every
     parameter at its reference value (gymnasium's defaults for the classic tasks).
     """
@@ -36,3 +37,13 @@ class Task:
     default_local_steps: int  # communication period N_c (SCCD's setup for the Gym tasks)
     default_rounds: int
     td3_defaults: Mapping[str, float] = field(default_factory=dict)  # per-task learner settings
+    # builds what the task needs outside any trace; raises TaskUnavailable with what to install
+    prepare: Callable[[], Any] = lambda: None
+
+
+class TaskUnavailable(RuntimeError):
+    """A task whose simulator is not installed; the message says what to install."""
+
+    def __init__(self, task: str, message: str):
+        self.task = task
+        super().__init__(f"task {task!r} {message}")

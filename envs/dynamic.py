@@ -4,6 +4,14 @@ Each client k draws a centre scale c_k ~ U(1 - spread, 1 + spread) per varied pa
 across clients). At every episode reset the episode's scale is re-drawn as
 clip(c_k + U(-fluctuation, fluctuation), 1 - spread, 1 + spread) (dynamic within a client), so every
 value stays within ±spread of nominal. `spread = fluctuation = 0` is the nominal task.
+
+Observation noise (the paper's MuJoCo setting): every observation the client sees is perturbed by
+psi * N(0, I), drawn fresh at every step from the client's own key ("additive"), or psi * N(0, I_m) is
+appended as m extra features ("append"). The noise keys are folded out of the step key, so the physics
+and reset streams are the same with and without noise: psi = 0 is the clean environment exactly.
+
+Host tasks (`envs.host.HostTask`: gymnasium on the host) keep their state on the host; the physics state
+is a handle and the auto-reset happens on the host inside the same callback as the step.
 """
 from __future__ import annotations
 
@@ -34,15 +42,39 @@ class StepResult:
     truncated: jax.Array
 
 
+NOISE_MODES = ("additive", "append")
+_STEP_NOISE, _RESET_NOISE = 1, 2  # fold_in tags: noise streams apart from the physics keys
+
+
 @dataclass(frozen=True)
 class DynamicEnv:
+    """A task made heterogeneous (per-client centre), dynamic (per-episode re-draw) and noisy.
+
+    `varied`: the physical parameters that vary (None = the task's own `varied`; () = none)."""
+
     task: Task
     spread: float = 0.5
     fluctuation: float = 0.1
+    obs_noise: float = 0.0  # psi
+    noise_mode: str = "additive"
+    noise_features: int = 0  # m, for "append"
+    varied: tuple[str, ...] | None = None
+
+    def __post_init__(self):
+        if self.noise_mode not in NOISE_MODES:
+            raise ValueError(f"noise_mode: got {self.noise_mode!r}; allowed: {', '.join(NOISE_MODES)}")
+        unknown = set(self.varying) - set(self.task.nominal)
+        if unknown:
+            raise ValueError(f"physics: {sorted(unknown)} not parameters of {self.task.name}; "
+                             f"allowed: {', '.join(sorted(self.task.nominal)) or 'none'}")
+
+    @property
+    def varying(self) -> tuple[str, ...]:
+        return self.task.varied if self.varied is None else tuple(self.varied)
 
     @property
     def obs_dim(self) -> int:
-        return self.task.obs_dim
+        return self.task.obs_dim + (self.noise_features if self.noise_mode == "append" else 0)
 
     @property
     def act_dim(self) -> int:
@@ -58,38 +90,80 @@ class DynamicEnv:
 
     def sample_centre(self, key: jax.Array) -> Params:
         """A client's centre scales, one per varied parameter."""
-        keys = jax.random.split(key, len(self.task.varied))
+        keys = jax.random.split(key, max(len(self.varying), 1))
         return {
             name: jax.random.uniform(k, (), minval=1 - self.spread, maxval=1 + self.spread)
-            for name, k in zip(self.task.varied, keys)
+            for name, k in zip(self.varying, keys)
         }
 
     def episode_params(self, key: jax.Array, centre: Params) -> Params:
-        keys = jax.random.split(key, len(self.task.varied))
+        keys = jax.random.split(key, max(len(self.varying), 1))
         params = {n: jnp.asarray(v, jnp.result_type(float)) for n, v in self.task.nominal.items()}
-        for name, k in zip(self.task.varied, keys):
+        for name, k in zip(self.varying, keys):
             jitter = jax.random.uniform(k, (), minval=-self.fluctuation, maxval=self.fluctuation)
             scale = jnp.clip(centre[name] + jitter, 1 - self.spread, 1 + self.spread)
             params[name] = params[name] * scale
         return params
 
-    def reset(self, key: jax.Array, centre: Params) -> EpisodeState:
+    def noisy(self, key: jax.Array, obs: jax.Array) -> jax.Array:
+        """What the client observes: obs + psi * N(0, I), or obs with psi * N(0, I_m) appended."""
+        if self.noise_mode == "append":
+            if self.noise_features == 0:
+                return obs
+            return jnp.concatenate([obs, self.obs_noise * jax.random.normal(key, (self.noise_features,), obs.dtype)])
+        if isinstance(self.obs_noise, (int, float)) and self.obs_noise == 0:
+            return obs
+        return obs + self.obs_noise * jax.random.normal(key, obs.shape, obs.dtype)
+
+    def reset(self, key: jax.Array, centre: Params, like: EpisodeState | None = None) -> EpisodeState:
+        """A new episode with physics drawn around `centre`. `like`: an episode state whose host
+        environment to reuse (host tasks; ignored by JAX tasks)."""
         kp, kr = jax.random.split(key)
         params = self.episode_params(kp, centre)
-        physics = self.task.reset(kr, params)
-        return EpisodeState(physics, params, jnp.zeros((), jnp.int32), self.task.observe(physics, params))
+        if getattr(self.task, "host", False):
+            physics, obs = self.task.open(kr, params, None if like is None else like.physics)
+        else:
+            physics = self.task.reset(kr, params)
+            obs = self.task.observe(physics, params)
+        obs = self.noisy(jax.random.fold_in(key, _RESET_NOISE), obs)
+        return EpisodeState(physics, params, jnp.zeros((), jnp.int32), obs)
 
     def step(
-        self, key: jax.Array, state: EpisodeState, action: jax.Array, centre: Params
+        self, key: jax.Array, state: EpisodeState, action: jax.Array, centre: Params, auto_reset: bool = True
     ) -> tuple[EpisodeState, StepResult]:
         """Step, then auto-reset (with freshly drawn physics) when the episode terminated or hit its
-        time limit. Truncation is reported apart from termination so that learners bootstrap on it."""
-        physics, reward, terminated = self.task.step(state.physics, action, state.params)
-        next_obs = self.task.observe(physics, state.params)
+        time limit. Truncation is reported apart from termination so that learners bootstrap on it.
+
+        `auto_reset=False` (JAX tasks; evaluation, which masks everything after the episode's end) keeps
+        stepping the finished episode and saves compiling a reset into the step."""
         t = state.t + 1
-        truncated = (t >= self.task.max_episode_steps) & ~terminated
+        time_up = t >= self.task.max_episode_steps
+        if getattr(self.task, "host", False):
+            return self._host_step(key, state, action, centre, t, time_up)
+        physics, reward, terminated = self.task.step(state.physics, action, state.params)
+        next_obs = self.noisy(jax.random.fold_in(key, _STEP_NOISE), self.task.observe(physics, state.params))
+        truncated = time_up & ~terminated
         done = terminated | truncated
-        fresh = self.reset(key, centre)
         cont = EpisodeState(physics, state.params, t, next_obs)
+        if not auto_reset:
+            return cont, StepResult(reward, next_obs, terminated, truncated)
+        fresh = self.reset(key, centre)
         new_state = jax.tree.map(lambda f, c: jnp.where(done, f, c), fresh, cont)
+        return new_state, StepResult(reward, next_obs, terminated, truncated)
+
+    def _host_step(self, key, state, action, centre, t, time_up):
+        kp, kr = jax.random.split(key)
+        next_params = self.episode_params(kp, centre)  # used by the host only if the episode ends
+        reward, next_obs, terminated, truncated, reset_obs = self.task.host_step(
+            state.physics, action, time_up, kr, next_params
+        )
+        done = terminated | truncated
+        next_obs = self.noisy(jax.random.fold_in(key, _STEP_NOISE), next_obs)
+        reset_obs = self.noisy(jax.random.fold_in(key, _RESET_NOISE), reset_obs)
+        new_state = EpisodeState(
+            state.physics,
+            jax.tree.map(lambda n, o: jnp.where(done, n, o), next_params, state.params),
+            jnp.where(done, 0, t),
+            jnp.where(done, reset_obs, next_obs),
+        )
         return new_state, StepResult(reward, next_obs, terminated, truncated)

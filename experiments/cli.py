@@ -42,8 +42,13 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     from experiments.runner import run  # heavy imports only after the arguments are known to be good
 
+    from envs import TaskUnavailable
+
     try:
         run(config, out, name, progress=not no_progress)
+    except TaskUnavailable as err:
+        sys.stderr.write(f"fdrl run: error: {err}\n")
+        return 2
     except KeyboardInterrupt:
         sys.stderr.write("fdrl run: interrupted; the rounds finished so far are in metrics.jsonl\n")
         return 130

@@ -7,6 +7,7 @@ sparsity), metrics.jsonl (one line per round and seed), summary.json.
 from __future__ import annotations
 
 import json
+import re
 import platform
 import time
 from pathlib import Path
@@ -19,7 +20,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 import fdrl_jax
-from envs import DynamicEnv, make_task
+from envs import make_env
 from fdrl_jax import sparse
 from fdrl_jax.config import Config, local_steps, validate
 from fdrl_jax.replay import replay_bytes
@@ -70,17 +71,18 @@ def run(config: Config, out_root: str | Path = "runs", name: str | None = None, 
     """Validate, run all seeds batched, write the run folder; returns the summary."""
     config = validate(config)
     console = console or Console()
-    env = DynamicEnv(make_task(config.task), config.env.spread, config.env.fluctuation)
+    env = make_env(config.task, config.env)  # raises TaskUnavailable before anything is written
     strategy = make_strategy(config)
     fed = make_federation(config, env, strategy)
     chunk_rounds = min(config.chunk_rounds, config.rounds)
     chunk = jax.jit(
-        jax.vmap(make_chunk_fn(fed.round, chunk_rounds, config.rounds), in_axes=(0, None)), donate_argnums=0
+        make_chunk_fn(fed.round, chunk_rounds, config.rounds), donate_argnums=0
     )
     keys = jax.random.split(jax.random.key(config.seed), config.seeds)
     state = jax.jit(jax.vmap(fed.init))(keys)
 
-    out = _unique_dir(Path(out_root), name or f"{time.strftime('%Y%m%d-%H%M%S')}-{config.label.lower()}-{config.task}")
+    default_name = f"{time.strftime('%Y%m%d-%H%M%S')}-{config.label.lower()}-{config.task}"
+    out = _unique_dir(Path(out_root), name or re.sub(r"[^A-Za-z0-9._+-]", "_", default_name))
     out.mkdir(parents=True)
     buffer_bytes = replay_bytes(jax.tree.map(lambda x: x[0, 0], state.clients.buffer))
     meta = {

@@ -26,6 +26,7 @@ class ClientState:
     agent: AgentState
     buffer: ReplayBuffer
     env: EpisodeState
+    eval_env: EpisodeState  # the environment the global model is evaluated on (its own, not the training one)
     centre: Any  # the client's physical-parameter centre scales
     fed: Any  # the strategy's per-client state
     key: jax.Array
@@ -94,11 +95,13 @@ def make_client_update(config: Config, env: DynamicEnv, strategy: Strategy) -> C
 
     def init(weight_key: jax.Array, client_key: jax.Array, centre_key: jax.Array) -> ClientState:
         k_mask, k_env, k_state = jax.random.split(client_key, 3)
+        k_eval = jax.random.fold_in(k_env, 1)
         centre = env.sample_centre(centre_key)
         return ClientState(
             agent=init_agent(td3, weight_key, k_mask),
             buffer=replay_init(capacity, env.obs_dim, env.act_dim),
             env=env.reset(k_env, centre),
+            eval_env=env.reset(k_eval, centre),
             centre=centre,
             fed=strategy.init_client(),
             key=k_state,

@@ -65,6 +65,13 @@ class AuxConfig:
 class EnvConfig:
     spread: float = 0.5  # per-client physical parameters within ±spread of nominal
     fluctuation: float = 0.1  # per-episode re-draw around the client's centre (clipped to ±spread)
+    # which physical parameters vary: auto (the task's: all for the classic and Box2D tasks, none for
+    # MuJoCo), none, or a comma list (MuJoCo: mass, friction)
+    physics: str = "auto"
+    obs_noise: float = 0.0  # psi: observations + psi * N(0, I), fresh every step (paper: 0, 1, 3 on MuJoCo)
+    noise_mode: str = "additive"  # additive | append (psi * N(0, I_m) as m extra features)
+    noise_features: int = 0  # m, for noise_mode append
+    backend: str = "mjx"  # Brax pipeline of the MuJoCo tasks: mjx | generalized | positional | spring
     eval_episodes: int = 1  # per client per round, deterministic global actor
 
 
@@ -137,12 +144,14 @@ def _choice(value: str, name: str, allowed: tuple[str, ...]) -> None:
 
 def validate(config: Config) -> Config:
     """Check every field; return the config with the method label normalised."""
-    from envs import TASKS  # local: envs imports nothing from here
+    import envs  # local: envs imports nothing from here
 
-    _check(config.task in TASKS, "task", f"unknown task {config.task!r}; allowed: {', '.join(sorted(TASKS))}")
-    task = TASKS[config.task]
-    resolved = {n: task.td3_defaults.get(n, TD3_DEFAULTS[n]) for n in TD3_DEFAULTS if getattr(config.td3, n) is None}
-    config = config.replace(td3=dataclasses.replace(config.td3, **resolved), rounds=task.default_rounds if config.rounds is None else config.rounds)
+    _check(envs.is_known_task(config.task), "task",
+           f"unknown task {config.task!r}; allowed: {', '.join(sorted(envs.TASKS))}, or gym:<gymnasium id>")
+    _, default_rounds, task_td3 = envs.task_defaults(config.task)
+    resolved = {n: task_td3.get(n, TD3_DEFAULTS[n]) for n in TD3_DEFAULTS if getattr(config.td3, n) is None}
+    config = config.replace(td3=dataclasses.replace(config.td3, **resolved),
+                            rounds=default_rounds if config.rounds is None else config.rounds)
     base, st, am = parse_method(config.method)
     for name, from_label in (("st", st), ("am", am)):
         explicit = getattr(config, name)
@@ -190,10 +199,22 @@ def validate(config: Config) -> Config:
     _check(0 <= e.spread < 1, "env.spread", f"got {e.spread}; must be in [0, 1)")
     _check(e.fluctuation >= 0, "env.fluctuation", f"got {e.fluctuation}; must be >= 0")
     _check(e.eval_episodes >= 1, "env.eval_episodes", f"got {e.eval_episodes}; must be an integer >= 1")
+    _check(e.obs_noise >= 0, "env.obs_noise", f"got {e.obs_noise}; must be >= 0")
+    _choice(e.noise_mode, "env.noise_mode", envs.NOISE_MODES)
+    _check(e.noise_features >= 0, "env.noise_features", f"got {e.noise_features}; must be an integer >= 0")
+    _check(e.noise_mode == "append" or e.noise_features == 0, "env.noise_features",
+           f"got {e.noise_features}; only used with env.noise_mode append")
+    _choice(e.backend, "env.backend", envs.BACKENDS)
+    if e.physics not in ("auto", "none"):
+        names = [p.strip() for p in e.physics.split(",")]
+        allowed = sorted(envs.TASKS[config.task].nominal) if config.task in envs.TASKS else []
+        bad = [p for p in names if p not in allowed]
+        _check(not bad, "env.physics", f"got {bad[0] if bad else ''!r} for {config.task}; allowed: auto, none, or a comma"
+               f" list of {', '.join(allowed) if allowed else '(this task has no physical parameters)'}")
     return config
 
 
 def local_steps(config: Config) -> int:
-    from envs import TASKS
+    from envs import task_defaults
 
-    return config.local_steps or TASKS[config.task].default_local_steps
+    return config.local_steps or task_defaults(config.task)[0]

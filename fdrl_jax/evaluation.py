@@ -4,22 +4,24 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from envs.dynamic import DynamicEnv
+from envs.dynamic import DynamicEnv, EpisodeState
 from fdrl_jax.td3 import TD3
 
 
-def evaluate(td3: TD3, env: DynamicEnv, actor_variables: dict, centre, key: jax.Array, episodes: int) -> jax.Array:
+def evaluate(td3: TD3, env: DynamicEnv, actor_variables: dict, centre, key: jax.Array, episodes: int,
+             like: EpisodeState | None = None) -> jax.Array:
     """Mean undiscounted return of `episodes` full episodes (until termination or the time limit), each
-    with physics freshly drawn around the client's centre."""
+    with physics freshly drawn around the client's centre. `like`: the client's evaluation environment
+    (host tasks reuse its host environment instead of opening one per episode)."""
 
     def episode(k):
         k_reset, k_steps = jax.random.split(k)
-        state = env.reset(k_reset, centre)
+        state = env.reset(k_reset, centre, like)
 
         def body(carry, k_step):
             state, ret, alive = carry
             action, _ = td3.actor.apply(actor_variables, state.obs)
-            new_state, res = env.step(k_step, state, action, centre)
+            new_state, res = env.step(k_step, state, action, centre, auto_reset=False)
             ret = ret + jnp.where(alive, res.reward, 0.0)
             alive = alive & ~(res.terminated | res.truncated)
             return (new_state, ret, alive), None

@@ -4,7 +4,7 @@
 that, for all clients at once (vmapped leading axis), runs N_c local env steps with one update each,
 drop/grow on schedule, upload, aggregation (+ top-k pruning under ST), broadcast, evaluation of the
 global model on every client's environment, and communication accounting.
-`make_chunk_fn` scans a chunk of rounds into one call; the caller jits (and vmaps over runs).
+`make_chunk_fn` scans a chunk of rounds of all runs (seeds) into one call; the caller jits.
 """
 from __future__ import annotations
 
@@ -59,8 +59,8 @@ def make_federation(config: Config, env: DynamicEnv, strategy: Strategy) -> Fede
         eval_key = jax.random.fold_in(state.key, round_index)
         actors = strategy.eval_actor(server, clients)
         returns = jax.vmap(
-            lambda a, c, kk: evaluate(client.td3, env, a, c, kk, config.env.eval_episodes)
-        )(actors, clients.centre, jax.random.split(eval_key, k))
+            lambda a, c, kk, like: evaluate(client.td3, env, a, c, kk, config.env.eval_episodes, like)
+        )(actors, clients.centre, jax.random.split(eval_key, k), clients.eval_env)
 
         up_dense, up_sparse = jax.vmap(payload_bytes)(payloads)
         down_dense, down_sparse = payload_bytes(global_payload)
@@ -82,21 +82,31 @@ def make_round_fn(config: Config, env: DynamicEnv, strategy: Strategy):
 
 
 def make_chunk_fn(round_fn, chunk_rounds: int, total_rounds: int):
-    """`chunk(state, start_round) -> (state, metrics with a leading chunk axis)`: a scan over
-    `chunk_rounds` rounds. Rounds at or past `total_rounds` are skipped (a real cond: the start index is
-    unbatched), so a last partial chunk reuses the same compiled program."""
+    """`chunk(states, start_round) -> (states, metrics)` for states with a leading runs axis (seeds,
+    batched hyperparameters): a scan over `chunk_rounds` rounds of the round vmapped over runs; metrics
+    come back as (runs, chunk_rounds, ...). Rounds at or past `total_rounds` are skipped by a real cond
+    (the start index is unbatched), so a last partial chunk reuses the same compiled program.
 
-    def chunk(state, start_round):
+    The runs vmap sits inside the cond, not around it: JAX cannot vmap a cond whose branches call the
+    host (the gymnasium tasks' `io_callback`)."""
+    runs_round = jax.vmap(round_fn, in_axes=(0, None))
+
+    def chunk(states, start_round):
         def body(s, r):
+            traced = {}  # the run branch's metric shapes, so that skip need not trace the round again
+
             def run(s):
-                return round_fn(s, r)
+                s, metrics = runs_round(s, r)
+                traced["metrics"] = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), metrics)
+                return s, metrics
 
             def skip(s):
-                _, shapes = jax.eval_shape(round_fn, s, r)
+                shapes = traced.get("metrics") or jax.eval_shape(runs_round, s, r)[1]
                 return s, jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
 
             return jax.lax.cond(r < total_rounds, run, skip, s)
 
-        return jax.lax.scan(body, state, start_round + jnp.arange(chunk_rounds))
+        states, metrics = jax.lax.scan(body, states, start_round + jnp.arange(chunk_rounds))
+        return states, jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), metrics)
 
     return chunk

@@ -2,7 +2,7 @@
 import jax
 import numpy as np
 
-from envs import DynamicEnv, make_task
+import envs
 from fdrl_jax.config import Config, SparseConfig, TD3Config, validate
 
 
@@ -13,8 +13,8 @@ def small_config(**changes) -> Config:
     return validate(base.replace(**changes))
 
 
-def make_env(config: Config) -> DynamicEnv:
-    return DynamicEnv(make_task(config.task), config.env.spread, config.env.fluctuation)
+def make_env(config: Config) -> envs.DynamicEnv:
+    return envs.make_env(config.task, config.env)
 
 
 def np_mlp(params: dict, masks: dict, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -11,7 +11,12 @@ from fdrl_jax.config import Config, ConfigError, parse_method, validate
 @pytest.mark.parametrize(
     "argv,needle",
     [
-        (["--task", "nope"], "task: unknown task 'nope'; allowed: cartpole, pendulum"),
+        (["--task", "nope"], "task: unknown task 'nope'; allowed: ant, bipedalwalkerhardcore, cartpole, halfcheetah"),
+        (["--env.obs-noise", "-1"], "env.obs_noise: got -1.0; must be >= 0"),
+        (["--env.noise-mode", "multiplicative"], "env.noise_mode: got 'multiplicative'; allowed: additive, append"),
+        (["--env.noise-features", "4"], "env.noise_features: got 4; only used with env.noise_mode append"),
+        (["--env.physics", "mass"], "env.physics: got 'mass' for pendulum; allowed: auto, none, or a comma list of"),
+        (["--env.backend", "physx"], "env.backend: got 'physx'; allowed: mjx, generalized, positional, spring"),
         (["--method", "fedprox"], "method: unknown method 'fedprox'"),
         (["--sparse.sparsity", "1.0"], "sparse.sparsity: got 1.0; must be in [0, 1)"),
         (["--sparse.sparsity", "-0.1"], "sparse.sparsity: got -0.1; must be in [0, 1)"),
@@ -80,8 +85,9 @@ def test_small_run_writes_config_metrics_and_summary(tmp_path):
     summary = json.loads((run / "summary.json").read_text())
     finals = [sum(r["eval_return"] for r in rows if r["seed"] == s) / 3 for s in (0, 1)]
     assert summary["final_return_seeds"] == pytest.approx(finals)
-    # a second run with the same name never overwrites the first
-    assert main(argv) == 0
+    # a second run with the same name never overwrites the first (a cheaper one: only the folder matters)
+    assert main(argv[:5] + ["--method", "QAvg", "--rounds", "1", "--local-steps", "12", "--clients", "1",
+                            "--td3.hidden", "8", "--td3.batch-size", "4", "--td3.warmup-steps", "4", "--no-progress"]) == 0
     assert (tmp_path / "r-1" / "summary.json").exists()
     assert json.loads((run / "summary.json").read_text()) == summary
 

@@ -111,5 +111,5 @@ def test_cartpole_termination_is_not_truncation():
 
 
 def test_unknown_task_message():
-    with pytest.raises(ValueError, match="task: unknown task 'nope'; allowed: cartpole, pendulum"):
+    with pytest.raises(ValueError, match="task: unknown task 'nope'; allowed: ant, bipedalwalkerhardcore, cartpole, halfcheetah"):
         make_task("nope")

@@ -53,7 +53,7 @@ def _run(config, rounds_per_chunk=2, seeds=1):
         traces["chunk"] += 1
         return chunk_fn(state, start)
 
-    chunk = jax.jit(jax.vmap(counted, in_axes=(0, None)), donate_argnums=0)
+    chunk = jax.jit(counted, donate_argnums=0)
     state = jax.jit(jax.vmap(fed.init))(jax.random.split(jax.random.key(config.seed), seeds))
     metrics = []
     for start in range(0, config.rounds, rounds_per_chunk):

@@ -1,0 +1,268 @@
+"""Gymnasium environments stepped on the host from inside the compiled round.
+
+Box2D has no JAX port, so LunarLanderContinuous and BipedalWalkerHardcore (and any gymnasium id, e.g.
+`HalfCheetah-v5` on CPU MuJoCo) run as ordinary gymnasium environments, one per client, kept in a
+host-side pool. The JAX side holds only a handle (int32) per environment; `jax.experimental.io_callback`
+opens, steps and auto-resets them, so the round stays one compiled call. Under vmap the callback runs
+once per client (sequentially, in client order), each with its own handle, action and parameters.
+
+Per-client physical parameters are applied on the host at every episode reset: the parameters of the
+new episode are drawn in JAX (`DynamicEnv`) and passed with every step, the host uses them only when the
+episode ends.
+"""
+from __future__ import annotations
+
+import contextlib
+import threading
+from dataclasses import dataclass, field
+from typing import Any, Callable, Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs.base import Task, TaskUnavailable
+
+
+def _gymnasium():
+    try:
+        import gymnasium
+    except ImportError as e:  # pragma: no cover - gymnasium is a dependency
+        raise TaskUnavailable("gymnasium", "needs gymnasium: pip install gymnasium") from e
+    return gymnasium
+
+
+class EnvPool:
+    """Host-side environments by handle. `apply(env, params)` sets an episode's physics before reset."""
+
+    def __init__(self, make: Callable[[], Any], apply: Callable[[Any, Mapping[str, float]], None]):
+        self._make, self._apply = make, apply
+        self._envs: list[Any] = []
+        self._lock = threading.Lock()
+
+    def __len__(self) -> int:
+        return len(self._envs)
+
+    def _reset(self, env, seed: int, params: Mapping[str, float]) -> np.ndarray:
+        self._apply(env, params)
+        obs, _ = env.reset(seed=int(seed))
+        return np.asarray(obs, np.float32)
+
+    def open(self, handle, seed, params):
+        """Reset environment `handle` (a new one when handle < 0); returns (handle, obs)."""
+        with self._lock:
+            h = int(handle)
+            if h < 0:
+                self._envs.append(self._make())
+                h = len(self._envs) - 1
+            env = self._envs[h]
+        return np.int32(h), self._reset(env, seed, {k: float(v) for k, v in params.items()})
+
+    def step(self, handle, action, time_up, seed, next_params):
+        """Step; on termination or time-up reset with the next episode's parameters.
+        Returns (reward, next_obs, terminated, truncated, obs after the reset or next_obs)."""
+        env = self._envs[int(handle)]
+        obs, reward, terminated, truncated, _ = env.step(np.asarray(action, np.float64))
+        truncated = bool(truncated or time_up) and not terminated
+        next_obs = np.asarray(obs, np.float32)
+        after = next_obs
+        if terminated or truncated:
+            after = self._reset(env, seed, {k: float(v) for k, v in next_params.items()})
+        return (np.float32(reward), next_obs, np.bool_(terminated), np.bool_(truncated), after)
+
+    def close(self) -> None:
+        with self._lock:
+            for env in self._envs:
+                env.close()
+            self._envs.clear()
+
+
+def _seed(key: jax.Array) -> jax.Array:
+    return jax.random.randint(key, (), 0, np.iinfo(np.int32).max, dtype=jnp.int32)
+
+
+@dataclass(frozen=True, eq=False)
+class HostTask(Task):
+    """A `Task` whose state lives on the host. `reset/observe/step` are unused; `open` and `host_step`
+    (called by `DynamicEnv`) cross to the host through `io_callback`."""
+
+    pool: EnvPool | None = None
+    host: bool = True
+    obs_dtype: Any = field(default=np.float32)
+
+    def open(self, key, params, handle=None):
+        h = jnp.asarray(-1 if handle is None else handle, jnp.int32)
+        shapes = (jax.ShapeDtypeStruct((), jnp.int32), jax.ShapeDtypeStruct((self.obs_dim,), jnp.float32))
+        return jax.experimental.io_callback(self.pool.open, shapes, h, _seed(key), dict(params))
+
+    def host_step(self, handle, action, time_up, key, next_params):
+        obs = jax.ShapeDtypeStruct((self.obs_dim,), jnp.float32)
+        flag = jax.ShapeDtypeStruct((), jnp.bool_)
+        shapes = (jax.ShapeDtypeStruct((), jnp.float32), obs, flag, flag, obs)
+        return jax.experimental.io_callback(
+            self.pool.step, shapes, handle, action, time_up, _seed(key), dict(next_params)
+        )
+
+
+def _unused(*_):
+    raise RuntimeError("host tasks are stepped through DynamicEnv (open / host_step)")
+
+
+# ---- per-task physics -------------------------------------------------------------------------------
+
+def _lunar_module():
+    gym = _gymnasium()
+    try:
+        from gymnasium.envs.box2d import lunar_lander
+    except (ImportError, gym.error.DependencyNotInstalled) as e:
+        raise TaskUnavailable("lunarlander", "needs Box2D: pip install 'fdrl_jax[box2d]' (or: pip install box2d pygame)") from e
+    return lunar_lander
+
+
+LUNAR_NOMINAL = {"main_engine_power": 13.0, "side_engine_power": 0.6, "side_engine_height": 14.0,
+                 "side_engine_away": 12.0, "gravity": -10.0}
+_LUNAR_CONSTANTS = {"main_engine_power": "MAIN_ENGINE_POWER", "side_engine_power": "SIDE_ENGINE_POWER",
+                    "side_engine_height": "SIDE_ENGINE_HEIGHT", "side_engine_away": "SIDE_ENGINE_AWAY"}
+
+
+def make_lunar_lander():
+    module = _lunar_module()
+
+    class PerClientLunarLander(module.LunarLander):
+        """LunarLander whose engine power and placement are per instance: gymnasium reads them as module
+        constants inside `step`, so they are swapped in around each step (host calls are sequential)."""
+
+        physics = dict(LUNAR_NOMINAL)
+
+        def step(self, action):
+            saved = {c: getattr(module, c) for c in _LUNAR_CONSTANTS.values()}
+            try:
+                for name, const in _LUNAR_CONSTANTS.items():
+                    setattr(module, const, self.physics[name])
+                return super().step(action)
+            finally:
+                for const, value in saved.items():
+                    setattr(module, const, value)
+
+    return PerClientLunarLander(continuous=True)
+
+
+def _apply_lunar(env, params):
+    env.physics = dict(params)
+    env.gravity = params["gravity"]  # gymnasium builds the world with it at reset
+
+
+BIPEDAL_NOMINAL = {"stump": 1.0, "stairs": 1.0, "pit": 1.0}
+
+
+class _ObstacleMix:
+    """Stands in for the walker's RNG while its terrain is generated: the draw of the next obstacle
+    (gymnasium: uniform over stump, stairs, pit) uses the client's weights instead."""
+
+    def __init__(self, rng: np.random.Generator, weights: np.ndarray):
+        self._rng, self._p = rng, weights / weights.sum()
+        self._uniform = bool(np.allclose(self._p, self._p[0]))  # nominal: gymnasium's own draw, exactly
+
+    def integers(self, low, high=None, *args, **kwargs):
+        if (low, high) == (1, 4) and not args and not kwargs and not self._uniform:
+            return 1 + int(self._rng.choice(3, p=self._p))
+        return self._rng.integers(low, high, *args, **kwargs)
+
+    def __getattr__(self, name):
+        return getattr(self._rng, name)
+
+
+def make_bipedal_hardcore():
+    gym = _gymnasium()
+    try:
+        from gymnasium.envs.box2d import bipedal_walker
+    except (ImportError, gym.error.DependencyNotInstalled) as e:
+        raise TaskUnavailable("bipedalwalkerhardcore", "needs Box2D: pip install 'fdrl_jax[box2d]' (or: pip install box2d pygame)") from e
+
+    class ObstacleMixWalker(bipedal_walker.BipedalWalker):
+        """BipedalWalkerHardcore with per-client obstacle weights (stump, stairs, pit)."""
+
+        weights = np.ones(3)
+
+        def _generate_terrain(self, hardcore):
+            rng = self.np_random
+            self._np_random = _ObstacleMix(rng, self.weights)
+            try:
+                return super()._generate_terrain(hardcore)
+            finally:
+                self._np_random = rng
+
+    return ObstacleMixWalker(hardcore=True)
+
+
+def _apply_bipedal(env, params):
+    env.weights = np.array([params["stump"], params["stairs"], params["pit"]], np.float64)
+
+
+def make_host_task(
+    name: str,
+    make: Callable[[], Any],
+    obs_dim: int,
+    act_dim: int,
+    max_action: float,
+    max_episode_steps: int,
+    nominal: Mapping[str, float] | None = None,
+    apply: Callable[[Any, Mapping[str, float]], None] = lambda env, params: None,
+    varied: tuple[str, ...] | None = None,
+    default_local_steps: int = 1000,
+    default_rounds: int = 100,
+    td3_defaults: Mapping[str, float] | None = None,
+) -> HostTask:
+    nominal = dict(nominal or {})
+    return HostTask(
+        name=name,
+        obs_dim=obs_dim,
+        act_dim=act_dim,
+        max_action=max_action,
+        max_episode_steps=max_episode_steps,
+        nominal=nominal,
+        varied=tuple(nominal) if varied is None else varied,
+        reset=_unused,
+        observe=_unused,
+        step=_unused,
+        default_local_steps=default_local_steps,
+        default_rounds=default_rounds,
+        td3_defaults=dict(td3_defaults or {}),
+        prepare=lambda: make().close(),
+        pool=EnvPool(make, apply),
+    )
+
+
+def gymnasium_task(env_id: str, **kwargs) -> HostTask:
+    """Any gymnasium environment with a Box action space symmetric about 0 (e.g. `HalfCheetah-v5`),
+    without per-client physics (observation noise still applies)."""
+    gym = _gymnasium()
+    try:
+        probe = gym.make(env_id, **kwargs)
+    except gym.error.Error as e:
+        raise TaskUnavailable(env_id, f"could not be made by gymnasium: {e}") from e
+    space, obs_space = probe.action_space, probe.observation_space
+    limit = probe.spec.max_episode_steps or 1000
+    probe.close()
+    if not isinstance(space, gym.spaces.Box) or not np.allclose(space.low, -space.high) or len(set(space.high)) != 1:
+        raise TaskUnavailable(env_id, "has no continuous action space symmetric about 0 with one bound; TD3 needs one")
+    return make_host_task(
+        name=f"gym:{env_id}",
+        make=lambda: gym.make(env_id, **kwargs).unwrapped,  # our time limit, not gymnasium's wrapper
+        obs_dim=int(np.prod(obs_space.shape)),
+        act_dim=int(np.prod(space.shape)),
+        max_action=float(space.high[0]),
+        max_episode_steps=int(limit),
+    )
+
+
+LUNARLANDER = make_host_task(
+    "lunarlander", make_lunar_lander, obs_dim=8, act_dim=2, max_action=1.0, max_episode_steps=1000,
+    nominal=LUNAR_NOMINAL, apply=_apply_lunar, varied=("main_engine_power", "side_engine_power", "side_engine_height"),
+    default_local_steps=300, default_rounds=300,
+)
+BIPEDALWALKERHARDCORE = make_host_task(
+    "bipedalwalkerhardcore", make_bipedal_hardcore, obs_dim=24, act_dim=4, max_action=1.0,
+    max_episode_steps=2000, nominal=BIPEDAL_NOMINAL, apply=_apply_bipedal,
+    default_local_steps=400, default_rounds=500,
+)

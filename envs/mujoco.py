@@ -1,0 +1,104 @@
+"""The paper's five MuJoCo tasks from Brax, MJX backend by default, behind the `Task` interface.
+
+The Brax environment is built lazily (loading the model takes a second or two) and only its pure
+`reset`/`step` are used: the time limit (1000 steps), auto-reset and observation noise come from
+`envs.dynamic.DynamicEnv`, termination (unhealthy hopper, walker, ant, humanoid) from Brax.
+
+Per-client physics are scales of the MJX model's JAX fields, applied to the system inside the traced
+step, so clients (a vmapped axis) each get their own dynamics with one compiled program:
+`mass` scales every body's mass and inertia, `friction` every geom's friction coefficients. Neither
+varies unless asked for (`DynamicEnv(varied=("mass",))`, `fdrl run --env.physics mass,friction`); the
+paper's MuJoCo heterogeneity is observation noise.
+"""
+from __future__ import annotations
+
+import contextlib
+import functools
+
+from envs.base import Task, TaskUnavailable
+
+BACKENDS = ("mjx", "generalized", "positional", "spring")
+# name -> (Brax name, observation size, action size), as Brax's defaults give them (checked by a test)
+SPECS = {
+    "halfcheetah": ("halfcheetah", 17, 6),
+    "hopper": ("hopper", 11, 3),
+    "walker2d": ("walker2d", 17, 6),
+    "ant": ("ant", 27, 8),
+    "humanoid": ("humanoid", 244, 17),
+}
+NOMINAL = {"mass": 1.0, "friction": 1.0}
+MUJOCO_TD3 = {"warmup_steps": 10_000}  # TD3's start steps on MuJoCo (Fujimoto et al.): one round here
+
+
+@functools.cache
+def brax_env(name: str, backend: str = "mjx"):
+    """The Brax environment (cached: one per task and backend)."""
+    if backend not in BACKENDS:
+        raise ValueError(f"env.backend: got {backend!r}; allowed: {', '.join(BACKENDS)}")
+    try:
+        from brax import envs
+    except ImportError as e:  # pragma: no cover - brax is a dependency
+        raise TaskUnavailable(name, "needs Brax and MuJoCo MJX: pip install brax mujoco-mjx") from e
+    return envs.get_environment(SPECS[name][0], backend=backend)
+
+
+def scaled_system(sys, params):
+    """The system with per-client physics: masses and inertias times `mass`, frictions times `friction`."""
+    return sys.tree_replace({
+        "body_mass": sys.body_mass * params["mass"],
+        "body_inertia": sys.body_inertia * params["mass"],
+        "geom_friction": sys.geom_friction * params["friction"],
+    })
+
+
+@contextlib.contextmanager
+def _with_system(env, sys):
+    """Brax's environments read `self.sys`; swapping it while tracing makes the system an input of the
+    traced step (what Brax's own domain-randomisation wrapper does)."""
+    old = env.sys
+    env.sys = sys
+    try:
+        yield env
+    finally:
+        env.sys = old
+
+
+def make_mujoco_task(name: str, backend: str = "mjx") -> Task:
+    _, obs_dim, act_dim = SPECS[name]
+
+    def reset(key, params):
+        env = brax_env(name, backend)
+        with _with_system(env, scaled_system(env.sys, params)) as e:
+            return e.reset(key)
+
+    def observe(state, params):
+        del params
+        return state.obs
+
+    def step(state, action, params):
+        env = brax_env(name, backend)
+        with _with_system(env, scaled_system(env.sys, params)) as e:
+            new = e.step(state, action)
+        # Brax's wrappers keep the episode's bookkeeping in `info`; the bare env's `done` is termination.
+        return new, new.reward, new.done > 0
+
+    return Task(
+        name=name if backend == "mjx" else f"{name}-{backend}",
+        obs_dim=obs_dim,
+        act_dim=act_dim,
+        max_action=1.0,
+        max_episode_steps=1000,
+        nominal=NOMINAL,
+        varied=(),
+        reset=reset,
+        observe=observe,
+        step=step,
+        default_local_steps=10_000,  # the paper: communication every 10,000 steps, 100 rounds
+        default_rounds=100,
+        td3_defaults=MUJOCO_TD3,
+        prepare=lambda: brax_env(name, backend),
+    )
+
+
+MUJOCO_TASKS = {name: make_mujoco_task(name) for name in SPECS}
+

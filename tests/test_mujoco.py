@@ -1,0 +1,55 @@
+"""The Brax/MJX MuJoCo tasks. Compiling MJX dominates on CPU, so these touch each task with a handful of
+steps; the per-client physics test compiles one step of one task."""
+import json
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+from envs import DynamicEnv
+from envs.mujoco import SPECS, brax_env
+from experiments.cli import main
+
+
+def test_declared_sizes_match_brax():
+    for name, (_, obs_dim, act_dim) in SPECS.items():
+        env = brax_env(name)
+        state = jax.eval_shape(env.reset, jax.random.key(0))
+        assert (state.obs.shape, env.action_size) == ((obs_dim,), act_dim), name
+
+
+def test_per_client_physics_changes_dynamics_without_a_retrace():
+    env = DynamicEnv(envs.TASKS["halfcheetah"], spread=0.5, fluctuation=0.0, varied=("mass", "friction"))
+
+    @jax.jit
+    @chex.assert_max_traces(n=1)
+    def step(keys, centres, actions):
+        state = jax.vmap(env.reset)(keys, centres)
+        for _ in range(3):
+            state, res = jax.vmap(env.step)(keys, state, actions, centres)
+        return res.next_obs, state.params
+
+    keys = jnp.stack([jax.random.key(0)] * 3)  # the same initial state for every client
+    actions = jnp.tile(jnp.linspace(-1, 1, 6), (3, 1))
+    centres = {"mass": jnp.array([1.0, 1.0, 1.4]), "friction": jnp.array([1.0, 1.0, 1.0])}
+    obs, params = step(keys, centres, actions)
+    np.testing.assert_allclose(params["mass"], [1.0, 1.0, 1.4], rtol=1e-6)
+    np.testing.assert_array_equal(obs[0], obs[1])  # same physics, same transition
+    assert np.max(np.abs(obs[2] - obs[0])) > 1e-3  # heavier cheetah moves differently
+    centres2 = {"mass": jnp.array([0.7, 1.2, 1.0]), "friction": jnp.array([0.6, 1.0, 1.5])}
+    obs2, _ = step(keys, centres2, actions)  # new values, same program
+    assert np.max(np.abs(obs2[0] - obs[0])) > 1e-3
+
+
+@pytest.mark.parametrize("task", sorted(SPECS))
+def test_short_run_of_each_mujoco_task(tmp_path, task):
+    argv = ["run", "--task", task, "--method", "QAvg", "--clients", "2", "--rounds", "1", "--local-steps", "6",
+            "--td3.hidden", "16", "--td3.batch-size", "4", "--td3.warmup-steps", "3", "--env.obs-noise", "1",
+            "--env.physics", "mass", "--no-progress", "--out", str(tmp_path), "--name", "r"]
+    assert main(argv) == 0
+    summary = json.loads((tmp_path / "r" / "summary.json").read_text())
+    meta = json.loads((tmp_path / "r" / "config.json").read_text())
+    assert np.isfinite(summary["final_return_mean"]) and meta["config"]["env"]["obs_noise"] == 1.0
