@@ -1,0 +1,91 @@
+"""`fdrl bench-envs`: environment steps per second and compile time, per task and batch size.
+
+What is timed is what a round runs: `DynamicEnv.step` (physics, per-client parameters, time limit,
+auto-reset, observation noise) vmapped over a batch of client environments and scanned over `steps`
+steps with random actions, in one jitted call. Compile time is `lower + compile` of that call. Each
+figure is the median of `repeats` timed calls after one warm-up call, the device synchronised by
+`block_until_ready`; the spread is (max - min) / median over the repeats.
+"""
+from __future__ import annotations
+
+import json
+import statistics
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+import envs
+from fdrl_jax.config import EnvConfig
+
+
+def make_stepper(env: envs.DynamicEnv, batch: int, steps: int):
+    def run(key):
+        k_centre, k_reset, k_steps = jax.random.split(key, 3)
+        centres = jax.vmap(env.sample_centre)(jax.random.split(k_centre, batch))
+        state = jax.vmap(env.reset)(jax.random.split(k_reset, batch), centres)
+
+        def body(carry, k):
+            state, total = carry
+            k_act, k_env = jax.random.split(k)
+            actions = jax.random.uniform(k_act, (batch, env.act_dim), minval=-env.max_action, maxval=env.max_action)
+            state, res = jax.vmap(env.step)(jax.random.split(k_env, batch), state, actions, centres)
+            return (state, total + jnp.sum(res.reward)), None
+
+        (state, total), _ = jax.lax.scan(body, (state, jnp.zeros(())), jax.random.split(k_steps, steps))
+        return total
+
+    return run
+
+
+def bench_env(task: str, batch: int, steps: int, repeats: int = 5, env_config: EnvConfig | None = None) -> dict:
+    env = envs.make_env(task, env_config or EnvConfig())
+    run = jax.jit(make_stepper(env, batch, steps))
+    t0 = time.perf_counter()
+    compiled = run.lower(jax.random.key(0)).compile()
+    compile_s = time.perf_counter() - t0
+    compiled(jax.random.key(1)).block_until_ready()  # warm-up
+    times = []
+    for r in range(repeats):
+        t0 = time.perf_counter()
+        compiled(jax.random.key(2 + r)).block_until_ready()
+        times.append(time.perf_counter() - t0)
+    median = statistics.median(times)
+    return {
+        "task": task,
+        "batch": batch,
+        "steps": steps,
+        "compile_s": compile_s,
+        "median_s": median,
+        "spread": (max(times) - min(times)) / median,
+        "env_steps_per_s": batch * steps / median,
+        "step_ms": 1e3 * median / steps,
+        "device": jax.devices()[0].device_kind,
+    }
+
+
+def main_bench(tasks: list[str], batches: list[int], steps: int, repeats: int, out: str | None,
+               backend: str = "mjx") -> list[dict]:
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console()
+    rows = []
+    for task in tasks:
+        for batch in batches:
+            n = steps if task in envs.MUJOCO_TASKS else steps * 10  # classic steps are ~1000x cheaper
+            row = bench_env(task, batch, n, repeats, EnvConfig(backend=backend))
+            rows.append(row)
+            console.print(f"{task:>22} batch {batch:5d}: {row['env_steps_per_s']:12.0f} steps/s  "
+                          f"({row['step_ms']:.3f} ms/step, spread {row['spread']:.1%})  compile {row['compile_s']:.1f} s")
+            if out:
+                Path(out).write_text(json.dumps(rows, indent=2))
+    table = Table(title=f"env steps per second on {jax.devices()[0].device_kind} (jax {jax.__version__})")
+    for col in ("task", "batch", "steps/s", "ms/step", "compile s"):
+        table.add_column(col, justify="right")
+    for r in rows:
+        table.add_row(r["task"], str(r["batch"]), f"{r['env_steps_per_s']:.0f}", f"{r['step_ms']:.3f}",
+                      f"{r['compile_s']:.1f}")
+    console.print(table)
+    return rows
