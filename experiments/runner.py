@@ -72,7 +72,7 @@ def run(config: Config, out_root: str | Path = "runs", name: str | None = None, 
     config = validate(config)
     console = console or Console()
     env = make_env(config.task, config.env)  # raises TaskUnavailable before anything is written
-    strategy = make_strategy(config)
+    strategy = make_strategy(config, env)
     fed = make_federation(config, env, strategy)
     chunk_rounds = min(config.chunk_rounds, config.rounds)
     chunk = jax.jit(

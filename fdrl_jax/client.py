@@ -97,13 +97,14 @@ def make_client_update(config: Config, env: DynamicEnv, strategy: Strategy) -> C
         k_mask, k_env, k_state = jax.random.split(client_key, 3)
         k_eval = jax.random.fold_in(k_env, 1)
         centre = env.sample_centre(centre_key)
+        agent = init_agent(td3, weight_key, k_mask)
         return ClientState(
-            agent=init_agent(td3, weight_key, k_mask),
+            agent=agent,
             buffer=replay_init(capacity, env.obs_dim, env.act_dim),
             env=env.reset(k_env, centre),
             eval_env=env.reset(k_eval, centre),
             centre=centre,
-            fed=strategy.init_client(),
+            fed=strategy.init_client(agent),
             key=k_state,
             episode_return=jnp.zeros(()),
         )
@@ -115,7 +116,7 @@ def make_client_update(config: Config, env: DynamicEnv, strategy: Strategy) -> C
         metrics = _record(metrics, info)
 
         def actor_phase(operand):
-            agent, metrics = operand
+            agent, fed, metrics = operand
             extra = None
             if strategy.actor_terms is not None:
                 extra = lambda p: strategy.actor_terms(fed, td3, p, agent.actor.masks, batch)
@@ -124,9 +125,11 @@ def make_client_update(config: Config, env: DynamicEnv, strategy: Strategy) -> C
                 aux_batch = replay_sample(buffer, k_aux_b, t_cfg.batch_size)
                 agent, aux_info = update_aux(td3, agent, batch, aux_batch, k_aux)
                 info = {**info, **aux_info}
-            return update_targets(td3, agent), _record(metrics, info)
+            if strategy.after_actor is not None:  # e.g. FedKL's snapshot and beta/sigma adaptation
+                fed = strategy.after_actor(fed, td3, agent, batch)
+            return update_targets(td3, agent), fed, _record(metrics, info)
 
-        agent, metrics = jax.lax.cond((u + 1) % delay == 0, actor_phase, lambda o: o, (agent, metrics))
+        agent, fed, metrics = jax.lax.cond((u + 1) % delay == 0, actor_phase, lambda o: o, (agent, fed, metrics))
         if config.st and s_cfg.sparsity > 0 and s_cfg.drop_fraction > 0:
             fraction = sparse.drop_fraction_at(s_cfg.drop_fraction, s_cfg.drop_schedule, u, total_steps - warmup)
             agent = jax.lax.cond(
@@ -135,7 +138,7 @@ def make_client_update(config: Config, env: DynamicEnv, strategy: Strategy) -> C
                 lambda a: a,
                 agent,
             )
-        return agent, metrics
+        return agent, fed, metrics
 
     def step(client: ClientState, t: jax.Array) -> tuple[ClientState, dict]:
         """One env step and (after warm-up) one gradient update. `t`: global env-step index (unbatched)."""
@@ -157,14 +160,15 @@ def make_client_update(config: Config, env: DynamicEnv, strategy: Strategy) -> C
             metrics,
             _record(metrics, {"episode_return": ep_return}),
         )
-        agent, metrics = jax.lax.cond(
+        agent, fed, metrics = jax.lax.cond(
             t >= warmup,
-            lambda op: learn(op[0], buffer, client.fed, k_learn, t - warmup, op[1]),
+            lambda op: learn(op[0], buffer, op[1], k_learn, t - warmup, op[2]),
             lambda op: op,
-            (client.agent, metrics),
+            (client.agent, client.fed, metrics),
         )
         client = client.replace(
             agent=agent,
+            fed=fed,
             buffer=buffer,
             env=env_state,
             key=key,

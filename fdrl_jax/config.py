@@ -76,6 +76,28 @@ class EnvConfig:
 
 
 @dataclass(frozen=True)
+class FedKLConfig:
+    """FedKL's penalties (baselines.md). Deterministic actor read as N(mu, (policy_std * max_action)^2)."""
+
+    policy_std: float = 0.1
+    kl_target: float = 2e-4  # for KL(mu_old, mu)
+    global_target: float = 7e-2  # for KL(mu_global, mu)
+    beta: float = 1.0  # initial beta
+    sigma: float = 1.0  # initial sigma (also its floor)
+    snapshot_interval: int = 10  # actor updates between refreshes of mu_old
+
+
+@dataclass(frozen=True)
+class FRDConfig:
+    """FRD's policy distillation on a public state set (baselines.md)."""
+
+    public_states: int = 5000  # states of a random policy in the nominal environment
+    distill_steps: int = 10  # Adam steps per round after the averaged actions arrive
+    distill_batch: int = 256
+    coef: float = 1.0  # lambda
+
+
+@dataclass(frozen=True)
 class Config:
     task: str = "pendulum"
     # a paper label: X (the plain baseline), ST+X, AM+X or Ours+X (both modules)
@@ -92,6 +114,8 @@ class Config:
     sparse: SparseConfig = field(default_factory=SparseConfig)
     aux: AuxConfig = field(default_factory=AuxConfig)
     env: EnvConfig = field(default_factory=EnvConfig)
+    fedkl: FedKLConfig = field(default_factory=FedKLConfig)
+    frd: FRDConfig = field(default_factory=FRDConfig)
 
     def replace(self, **changes: Any) -> "Config":
         return dataclasses.replace(self, **changes)
@@ -110,10 +134,10 @@ class Config:
         return dataclasses.asdict(self)
 
 
-DISPLAY_NAMES = {"qavg": "QAvg"}
+DISPLAY_NAMES = {"qavg": "QAvg", "frl": "FRL", "fedkl": "FedKL", "frd": "FRD"}
 AUX_STEP_FRACTION = 0.1
 TD3_DEFAULTS = {"actor_lr": 3e-4, "critic_lr": 3e-4, "gamma": 0.99, "warmup_steps": 1000}
-METHOD_ALIASES = {"fedavg": "qavg", "qavg": "qavg"}
+METHOD_ALIASES = {"fedavg": "qavg", "qavg": "qavg", "frl": "frl", "fedkl": "fedkl", "frd": "frd"}
 PREFIXES = {"ours": (True, True), "st": (True, False), "am": (False, True)}
 
 
@@ -205,6 +229,15 @@ def validate(config: Config) -> Config:
     _check(e.noise_mode == "append" or e.noise_features == 0, "env.noise_features",
            f"got {e.noise_features}; only used with env.noise_mode append")
     _choice(e.backend, "env.backend", envs.BACKENDS)
+    k = config.fedkl
+    for name in ("policy_std", "kl_target", "global_target", "beta", "sigma"):
+        _check(getattr(k, name) > 0, f"fedkl.{name}", f"got {getattr(k, name)}; must be > 0")
+    _check(k.beta <= 20 and k.sigma <= 20, "fedkl.beta" if k.beta > 20 else "fedkl.sigma", "must be <= 20 (the clamp)")
+    d = config.frd
+    for name in ("public_states", "distill_steps", "distill_batch"):
+        _check(getattr(d, name) >= 1, f"frd.{name}", f"got {getattr(d, name)}; must be an integer >= 1")
+    _check(d.coef > 0, "frd.coef", f"got {d.coef}; must be > 0")
+    _check(k.snapshot_interval >= 1, "fedkl.snapshot_interval", f"got {k.snapshot_interval}; must be an integer >= 1")
     if e.physics not in ("auto", "none"):
         names = [p.strip() for p in e.physics.split(",")]
         allowed = sorted(envs.TASKS[config.task].nominal) if config.task in envs.TASKS else []

@@ -51,7 +51,7 @@ def make_federation(config: Config, env: DynamicEnv, strategy: Strategy) -> Fede
     def round_fn(state: FedState, round_index: jax.Array) -> tuple[FedState, dict]:
         t0 = round_index * n_local
         clients, train = jax.vmap(client.local_phase, in_axes=(0, None), axis_name="clients")(state.clients, t0)
-        payloads = jax.vmap(strategy.upload)(clients)
+        payloads = jax.vmap(strategy.upload, in_axes=(0, None))(clients, state.server)
         server, global_payload = strategy.aggregate(state.server, payloads, strategy.weights(clients))
         server = strategy.commit(server, global_payload)
         clients = jax.vmap(strategy.download, in_axes=(0, None, None))(clients, global_payload, server)

@@ -45,7 +45,7 @@ def test_payload_bytes_dense_and_sparse_by_hand():
 
 def _run(config, rounds_per_chunk=2, seeds=1):
     env = make_env(config)
-    fed = make_federation(config, env, make_strategy(config))
+    fed = make_federation(config, env, make_strategy(config, env))
     traces = {"chunk": 0}
     chunk_fn = make_chunk_fn(fed.round, rounds_per_chunk, config.rounds)
 

@@ -1,14 +1,31 @@
 """Federated strategies behind one interface; ST wraps any of them."""
 from fdrl_jax.strategies.base import Strategy, average_network, is_network, uniform_weights
+import dataclasses
+
+from fdrl_jax.strategies.fedkl import make_fedkl
+from fdrl_jax.strategies.frd import make_frd
+from fdrl_jax.strategies.frl import make_frl
 from fdrl_jax.strategies.qavg import make_qavg
 from fdrl_jax.strategies.sparse_training import with_sparse_training
 
-BASE_STRATEGIES = {"qavg": make_qavg}
+BASE_STRATEGIES = {"qavg": make_qavg, "frl": make_frl, "fedkl": make_fedkl, "frd": make_frd}
 
 
-def make_strategy(config) -> Strategy:
-    """The config's method, wrapped by ST when `config.st` (AM acts inside the client update)."""
-    strategy = BASE_STRATEGIES[config.method](average=config.sparse.average if config.st else "mean")
+NEEDS_ENV = ("frd",)  # factories that take (config, env) first
+
+
+def make_strategy(config, env=None) -> Strategy:
+    """The config's method, wrapped by ST when `config.st` (AM acts inside the client update).
+    `env`: the clients' environment, needed by FRD (its public states)."""
+    options = dataclasses.asdict(getattr(config, config.method)) if hasattr(config, config.method) else {}
+    options["average"] = config.sparse.average if config.st else "mean"
+    factory = BASE_STRATEGIES[config.method]
+    if config.method in NEEDS_ENV:
+        if env is None:
+            raise ValueError(f"method {config.method}: make_strategy(config, env) needs the environment")
+        strategy = factory(config, env, **options)
+    else:
+        strategy = factory(**options)
     if config.st:
         strategy = with_sparse_training(strategy, config.sparse.prune)
     return strategy
@@ -20,6 +37,9 @@ __all__ = [
     "is_network",
     "uniform_weights",
     "make_qavg",
+    "make_frl",
+    "make_fedkl",
+    "make_frd",
     "with_sparse_training",
     "make_strategy",
     "BASE_STRATEGIES",

@@ -22,9 +22,10 @@ class Strategy(NamedTuple):
     """A federated method.
 
     init_server(clients) -> server state, from the initial clients (leading K axis).
-    init_client() -> per-client strategy state (e.g. FedKL's beta/sigma), vmapped.
+    init_client(agent) -> per-client strategy state (e.g. FedKL's beta/sigma), from the client's initial agent.
     actor_terms(fed, td3, actor_params, actor_masks, batch) -> (extra actor loss, info), or None.
-    upload(client) -> payload of one client.
+    after_actor(fed, td3, agent, batch) -> fed: per-client state update after each actor step, or None.
+    upload(client, server) -> payload of one client (the server state as last broadcast, e.g. FRD's public states).
     aggregate(server, payloads (K, ...), weights (K,)) -> (server, global payload).
     commit(server, global payload) -> server: records the final global payload (after ST's pruning).
     download(client, global payload, server) -> client.
@@ -34,14 +35,15 @@ class Strategy(NamedTuple):
 
     name: str
     init_server: Callable[[Any], Any]
-    upload: Callable[[Any], dict]
+    upload: Callable[[Any, Any], dict]
     aggregate: Callable[[Any, dict, jax.Array], tuple[Any, dict]]
     download: Callable[[Any, dict, Any], Any]
     eval_actor: Callable[[Any, Any], dict]
     weights: Callable[[Any], jax.Array]
     commit: Callable[[Any, dict], Any] = lambda server, global_payload: server
-    init_client: Callable[[], Any] = lambda: None
+    init_client: Callable[[Any], Any] = lambda agent: None
     actor_terms: Callable | None = None
+    after_actor: Callable | None = None
     doc: dict = {}
 
 
@@ -74,3 +76,23 @@ def average_network(variables: dict, weights: jax.Array, mode: str = "mean") -> 
     elif mode != "mean":
         raise ValueError(f"average: got {mode!r}; allowed: mean, holders")
     return {"params": summed, "masks": masks}
+
+
+def broadcast_global_actor(server: Any, clients: Any) -> dict:
+    """`eval_actor` of the methods with one global model: the server's actor, for every client."""
+    k = uniform_weights(clients).shape[0]
+    return jax.tree.map(lambda x: jnp.broadcast_to(x, (k,) + x.shape), server["global"]["actor"])
+
+
+def adopt_global(client: Any, global_payload: dict, reset_targets: bool) -> Any:
+    """The client restarts from the global actor and critics; its targets are reset to them
+    (`reset_targets`) or taken from the payload's averaged targets."""
+    agent = client.agent
+    actor = agent.actor.replace(variables=global_payload["actor"])
+    critic = agent.critic.replace(variables=global_payload["critic"])
+    if reset_targets:
+        targets = global_payload["actor"]["params"], global_payload["critic"]["params"]
+    else:
+        targets = global_payload["actor_target"]["params"], global_payload["critic_target"]["params"]
+    agent = agent.replace(actor=actor, critic=critic, actor_target=targets[0], critic_target=targets[1])
+    return client.replace(agent=agent)

@@ -9,11 +9,11 @@ from __future__ import annotations
 
 import jax
 
-from fdrl_jax.strategies.base import Strategy, average_network, uniform_weights
+from fdrl_jax.strategies.base import Strategy, adopt_global, average_network, broadcast_global_actor, uniform_weights
 
 
 def make_qavg(average: str = "mean") -> Strategy:
-    def upload(client):
+    def upload(client, server=None):
         return {"actor": client.agent.actor.variables, "critic": client.agent.critic.variables}
 
     def init_server(clients):
@@ -24,29 +24,13 @@ def make_qavg(average: str = "mean") -> Strategy:
         global_payload = {name: average_network(v, weights, average) for name, v in payloads.items()}
         return server, global_payload
 
-    def download(client, global_payload, server):
-        agent = client.agent
-        actor = agent.actor.replace(variables=global_payload["actor"])
-        critic = agent.critic.replace(variables=global_payload["critic"])
-        agent = agent.replace(
-            actor=actor,
-            critic=critic,
-            actor_target=global_payload["actor"]["params"],
-            critic_target=global_payload["critic"]["params"],
-        )
-        return client.replace(agent=agent)
-
-    def eval_actor(server, clients):
-        k = uniform_weights(clients).shape[0]
-        return jax.tree.map(lambda x: jax.numpy.broadcast_to(x, (k,) + x.shape), server["global"]["actor"])
-
     return Strategy(
         name="qavg",
         init_server=init_server,
         upload=upload,
         aggregate=aggregate,
-        download=download,
-        eval_actor=eval_actor,
+        download=lambda client, global_payload, server: adopt_global(client, global_payload, reset_targets=True),
+        eval_actor=broadcast_global_actor,
         commit=lambda server, global_payload: {"global": global_payload},
         weights=uniform_weights,
         doc={

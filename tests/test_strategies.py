@@ -1,0 +1,122 @@
+"""The federated baselines: aggregations on hand-made inputs, client terms by hand, and end-to-end runs."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fdrl_jax import sparse
+from fdrl_jax.config import SparseConfig, TD3Config
+from fdrl_jax.round import make_chunk_fn, make_federation
+from fdrl_jax.strategies import make_fedkl, make_frd, make_frl, make_strategy
+from fdrl_jax.strategies.fedkl import adapt, kl
+from fdrl_jax.td3 import make_td3
+from tests.helpers import make_env, small_config
+
+
+def _net(kernel, bias):
+    k = jnp.asarray(kernel, jnp.float32)
+    return {"params": {"d": {"kernel": k, "bias": jnp.asarray(bias, jnp.float32)}}, "masks": {"d": {"kernel": k != 0}}}
+
+
+def test_frl_sample_weighted_mean_of_online_networks_and_targets():
+    # two clients with 1 and 3 samples: weights 1/4, 3/4 for every network, targets included
+    payloads = {
+        "actor": _net([[[1.0, 2.0]], [[5.0, 6.0]]], [[0.0], [4.0]]),
+        "critic": _net([[[2.0]], [[6.0]]], [[1.0], [1.0]]),
+        "actor_target": _net([[[0.0, 4.0]], [[4.0, 8.0]]], [[8.0], [0.0]]),
+        "critic_target": _net([[[1.0]], [[1.0]]], [[0.0], [2.0]]),
+    }
+    strategy = make_frl()
+    _, out = strategy.aggregate(None, payloads, jnp.array([1.0, 3.0]))
+    np.testing.assert_allclose(out["actor"]["params"]["d"]["kernel"], [[4.0, 5.0]])
+    np.testing.assert_allclose(out["actor"]["params"]["d"]["bias"], [3.0])
+    np.testing.assert_allclose(out["critic"]["params"]["d"]["kernel"], [[5.0]])
+    np.testing.assert_allclose(out["actor_target"]["params"]["d"]["kernel"], [[3.0, 7.0]])
+    np.testing.assert_allclose(out["actor_target"]["params"]["d"]["bias"], [2.0])
+    np.testing.assert_allclose(out["critic_target"]["params"]["d"]["bias"], [1.5])
+
+
+def test_fedkl_doubling_halving_rule_and_clamps():
+    target = 1.0
+    assert float(adapt(jnp.float32(4.0), 0.5, target, 1e-8)) == 2.0  # below target / 1.1: halve
+    assert float(adapt(jnp.float32(4.0), 2.0, target, 1e-8)) == 8.0  # above target * 1.1: double
+    assert float(adapt(jnp.float32(4.0), 1.05, target, 1e-8)) == 4.0  # within the band: keep
+    assert float(adapt(jnp.float32(16.0), 2.0, target, 1e-8)) == 20.0  # clamp high
+    assert float(adapt(jnp.float32(1.0), 0.0, target, 1.0)) == 1.0  # sigma never below its initial value
+    assert float(adapt(jnp.float32(1.5e-8), 0.0, target, 1e-8)) == pytest.approx(1e-8)
+
+
+def test_fedkl_penalty_by_hand_and_adaptation_after_an_actor_step():
+    config = small_config(method="FedKL", td3=TD3Config(hidden=8, batch_size=4, warmup_steps=2))
+    env = make_env(config)
+    td3 = make_td3(config, env.obs_dim, env.act_dim, env.max_action)
+    strategy = make_fedkl(policy_std=0.5, kl_target=1e-4, global_target=2e-4, beta=2.0, sigma=3.0)
+    fed_init = make_federation(config, env, strategy)
+    client = jax.tree.map(lambda x: x[0], fed_init.init(jax.random.key(0)).clients)
+    agent, fed = client.agent, client.fed
+    obs = jax.random.normal(jax.random.key(1), (4, env.obs_dim))
+    moved = jax.tree.map(lambda p: p + 0.05, agent.actor.params)
+    masks = agent.actor.masks
+    mu0, _ = td3.actor.apply(agent.actor.variables, obs)
+    mu1, _ = td3.actor.apply({"params": moved, "masks": masks}, obs)
+    s = 0.5 * env.max_action
+    kl_hand = np.sum((np.asarray(mu0) - np.asarray(mu1)) ** 2, axis=-1) / (2 * s**2)
+    np.testing.assert_allclose(kl(td3, agent.actor.params, moved, masks, obs, 0.5), kl_hand, rtol=1e-5)
+    assert kl_hand.mean() > 1.1 * 2e-4  # the move below is large against both targets
+    batch = client.buffer.data.__class__(obs, None, None, None, None)  # only the states matter here
+    penalty, _ = strategy.actor_terms(fed, td3, moved, masks, batch)
+    expected = 2.0 * kl_hand.mean() + 3.0 * np.mean(np.sqrt(np.maximum(kl_hand, 1e-8)))
+    assert float(penalty) == pytest.approx(expected, rel=1e-5)
+    # after a step that moved the actor a lot: both KLs exceed their targets -> beta and sigma double
+    stepped = agent.replace(actor=agent.actor.with_params(moved))
+    fed2 = strategy.after_actor(fed, td3, stepped, batch)
+    assert (float(fed2.beta), float(fed2.sigma), int(fed2.updates)) == (4.0, 6.0, 1)
+    # no movement: both KLs ~0 -> beta halves, sigma stays at its floor (its initial value)
+    fed3 = strategy.after_actor(fed, td3, agent, batch)
+    assert (float(fed3.beta), float(fed3.sigma)) == (1.0, 3.0)
+
+
+def test_frd_averages_actions_and_distillation_pulls_each_actor_to_them():
+    config = small_config(method="FRD", td3=TD3Config(hidden=8, batch_size=4, warmup_steps=2))
+    env = make_env(config)
+    strategy = make_frd(config, env, public_states=64, distill_steps=30, distill_batch=32, coef=1.0)
+    actions = jnp.array([[[1.0], [0.0]], [[3.0], [-2.0]], [[5.0], [2.0]]])  # 3 clients, 2 public states
+    _, out = strategy.aggregate(None, {"actions": actions}, jnp.array([1.0, 1.0, 2.0]))
+    np.testing.assert_allclose(out["actions"], [[3.5], [0.5]])  # weights 1/4, 1/4, 1/2
+
+    fed = make_federation(config, env, strategy)
+    state = fed.init(jax.random.key(0))
+    server = state.server
+    assert server["public_states"].shape == (64, env.obs_dim)
+    np.testing.assert_allclose(np.linalg.norm(server["public_states"][:, :2], axis=1), 1.0, rtol=1e-5)  # cos, sin
+    payloads = jax.vmap(strategy.upload, in_axes=(0, None))(state.clients, server)
+    _, target = strategy.aggregate(server, payloads, jnp.ones(config.clients))
+    target = {"actions": jnp.full_like(target["actions"], 0.7)}  # a target none of the actors meets
+    td3 = make_td3(config, env.obs_dim, env.act_dim, env.max_action)
+
+    def gap(client):
+        mu, _ = td3.actor.apply(client.agent.actor.variables, server["public_states"])
+        return float(jnp.mean((mu - 0.7) ** 2))
+
+    client = jax.tree.map(lambda x: x[0], state.clients)
+    after = strategy.download(client, target, server)
+    assert gap(after) < 0.5 * gap(client)
+    np.testing.assert_array_equal(after.agent.critic.params["SparseMLP_0"]["SparseDense_0"]["kernel"],
+                                  client.agent.critic.params["SparseMLP_0"]["SparseDense_0"]["kernel"])  # local
+
+
+@pytest.mark.parametrize("method", ["FRL", "Ours+FRL", "FedKL", "Ours+FedKL", "FRD", "Ours+FRD"])
+def test_variants_run_and_st_budgets_stay_exact(method):
+    config = small_config(method=method, rounds=3, local_steps=8,
+                          sparse=SparseConfig(sparsity=0.5, topology_interval=3))
+    env = make_env(config)
+    fed = make_federation(config, env, make_strategy(config, env))
+    chunk = jax.jit(make_chunk_fn(fed.round, 3, config.rounds))
+    state = jax.jit(jax.vmap(fed.init))(jax.random.split(jax.random.key(0), 1))
+    state, metrics = chunk(state, 0)
+    assert np.all(np.isfinite(np.asarray(metrics["eval_return"])))
+    if config.st:
+        counts = sparse.layer_counts(jax.tree.map(lambda x: x[0], state.clients.agent.actor.masks))
+        init_counts = sparse.layer_counts(jax.tree.map(lambda x: x[0], jax.jit(jax.vmap(fed.init))(
+            jax.random.split(jax.random.key(0), 1)).clients.agent.actor.masks))
+        assert jax.tree.all(jax.tree.map(lambda a, b: bool(jnp.all(a == b)), counts, init_counts))
