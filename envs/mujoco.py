@@ -15,6 +15,8 @@ from __future__ import annotations
 import contextlib
 import functools
 
+import jax
+
 from envs.base import Task, TaskUnavailable
 
 BACKENDS = ("mjx", "generalized", "positional", "spring")
@@ -39,7 +41,9 @@ def brax_env(name: str, backend: str = "mjx"):
         from brax import envs
     except ImportError as e:  # pragma: no cover - brax is a dependency
         raise TaskUnavailable(name, "needs Brax and MuJoCo MJX: pip install brax mujoco-mjx") from e
-    return envs.get_environment(SPECS[name][0], backend=backend)
+    # built concretely even when first asked for inside a trace: it is cached and outlives that trace
+    with jax.ensure_compile_time_eval():
+        return envs.get_environment(SPECS[name][0], backend=backend)
 
 
 def scaled_system(sys, params):
@@ -66,6 +70,9 @@ def _with_system(env, sys):
 def make_mujoco_task(name: str, backend: str = "mjx") -> Task:
     _, obs_dim, act_dim = SPECS[name]
 
+    # Inner jits: JAX traces MJX once per input shape and reuses the jaxpr at every call site (the
+    # round calls reset and step in several places), which halves the time spent tracing.
+    @jax.jit
     def reset(key, params):
         env = brax_env(name, backend)
         with _with_system(env, scaled_system(env.sys, params)) as e:
@@ -75,6 +82,7 @@ def make_mujoco_task(name: str, backend: str = "mjx") -> Task:
         del params
         return state.obs
 
+    @jax.jit
     def step(state, action, params):
         env = brax_env(name, backend)
         with _with_system(env, scaled_system(env.sys, params)) as e:

@@ -98,11 +98,13 @@ def make_client_update(config: Config, env: DynamicEnv, strategy: Strategy) -> C
         k_eval = jax.random.fold_in(k_env, 1)
         centre = env.sample_centre(centre_key)
         agent = init_agent(td3, weight_key, k_mask)
+        env_state = env.reset(k_env, centre)
         return ClientState(
             agent=agent,
             buffer=replay_init(capacity, env.obs_dim, env.act_dim),
-            env=env.reset(k_env, centre),
-            eval_env=env.reset(k_eval, centre),
+            env=env_state,
+            # host tasks evaluate on an environment of their own; JAX tasks only need its structure here
+            eval_env=env.reset(k_eval, centre) if getattr(env.task, "host", False) else env_state,
             centre=centre,
             fed=strategy.init_client(agent),
             key=k_state,

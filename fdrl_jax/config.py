@@ -98,6 +98,15 @@ class FRDConfig:
 
 
 @dataclass(frozen=True)
+class AFedPGConfig:
+    """AFedPG's server steps (baselines.md)."""
+
+    eta: float = 0.0  # server step size; 0 = the median norm of the first round's updates
+    eta_decay: float = 1.0  # per round
+    jitter: float = 0.3  # log-normal sigma of the per-round compute times
+
+
+@dataclass(frozen=True)
 class Config:
     task: str = "pendulum"
     # a paper label: X (the plain baseline), ST+X, AM+X or Ours+X (both modules)
@@ -116,6 +125,7 @@ class Config:
     env: EnvConfig = field(default_factory=EnvConfig)
     fedkl: FedKLConfig = field(default_factory=FedKLConfig)
     frd: FRDConfig = field(default_factory=FRDConfig)
+    afedpg: AFedPGConfig = field(default_factory=AFedPGConfig)
 
     def replace(self, **changes: Any) -> "Config":
         return dataclasses.replace(self, **changes)
@@ -134,10 +144,10 @@ class Config:
         return dataclasses.asdict(self)
 
 
-DISPLAY_NAMES = {"qavg": "QAvg", "frl": "FRL", "fedkl": "FedKL", "frd": "FRD"}
+DISPLAY_NAMES = {"qavg": "QAvg", "frl": "FRL", "fedkl": "FedKL", "frd": "FRD", "afedpg": "AFedPG"}
 AUX_STEP_FRACTION = 0.1
 TD3_DEFAULTS = {"actor_lr": 3e-4, "critic_lr": 3e-4, "gamma": 0.99, "warmup_steps": 1000}
-METHOD_ALIASES = {"fedavg": "qavg", "qavg": "qavg", "frl": "frl", "fedkl": "fedkl", "frd": "frd"}
+METHOD_ALIASES = {"fedavg": "qavg", "qavg": "qavg", "frl": "frl", "fedkl": "fedkl", "frd": "frd", "afedpg": "afedpg"}
 PREFIXES = {"ours": (True, True), "st": (True, False), "am": (False, True)}
 
 
@@ -233,6 +243,10 @@ def validate(config: Config) -> Config:
     for name in ("policy_std", "kl_target", "global_target", "beta", "sigma"):
         _check(getattr(k, name) > 0, f"fedkl.{name}", f"got {getattr(k, name)}; must be > 0")
     _check(k.beta <= 20 and k.sigma <= 20, "fedkl.beta" if k.beta > 20 else "fedkl.sigma", "must be <= 20 (the clamp)")
+    g = config.afedpg
+    _check(g.eta >= 0, "afedpg.eta", f"got {g.eta}; must be >= 0 (0 = calibrate)")
+    _check(0 < g.eta_decay <= 1, "afedpg.eta_decay", f"got {g.eta_decay}; must be in (0, 1]")
+    _check(g.jitter >= 0, "afedpg.jitter", f"got {g.jitter}; must be >= 0")
     d = config.frd
     for name in ("public_states", "distill_steps", "distill_batch"):
         _check(getattr(d, name) >= 1, f"frd.{name}", f"got {getattr(d, name)}; must be an integer >= 1")

@@ -46,6 +46,7 @@ def make_federation(config: Config, env: DynamicEnv, strategy: Strategy) -> Fede
         clients = jax.vmap(client.init, in_axes=(None, 0, 0))(
             k_weights, jax.random.split(k_clients, k), jax.random.split(k_centres, k)
         )
+        clients = strategy.init_clients(clients)
         return FedState(clients, strategy.init_server(clients), k_run)
 
     def round_fn(state: FedState, round_index: jax.Array) -> tuple[FedState, dict]:

@@ -7,7 +7,8 @@ import pytest
 from fdrl_jax import sparse
 from fdrl_jax.config import SparseConfig, TD3Config
 from fdrl_jax.round import make_chunk_fn, make_federation
-from fdrl_jax.strategies import make_fedkl, make_frd, make_frl, make_strategy
+from fdrl_jax.strategies import make_afedpg, make_fedkl, make_frd, make_frl, make_strategy
+from fdrl_jax.strategies.afedpg import alpha_at, server_steps
 from fdrl_jax.strategies.fedkl import adapt, kl
 from fdrl_jax.td3 import make_td3
 from tests.helpers import make_env, small_config
@@ -105,9 +106,45 @@ def test_frd_averages_actions_and_distillation_pulls_each_actor_to_them():
                                   client.agent.critic.params["SparseMLP_0"]["SparseDense_0"]["kernel"])  # local
 
 
-@pytest.mark.parametrize("method", ["FRL", "Ours+FRL", "FedKL", "Ours+FedKL", "FRD", "Ours+FRD"])
+def test_afedpg_normalised_momentum_steps_in_arrival_order():
+    theta, zeros = {"w": jnp.zeros(2)}, {"w": jnp.zeros(2)}
+    deltas = {"w": jnp.array([[3.0, 4.0], [0.0, 1.0]])}
+    # version 0: alpha = 1, so d is the arriving update itself; client 1 arrives first
+    out, prev, d, k = server_steps(theta, theta, zeros, jnp.int32(0), 1.0, deltas, jnp.array([1, 0]), 0)
+    np.testing.assert_allclose(out["w"], [0.6, 1.8], rtol=1e-6)  # [0, 1] then + [3, 4] / 5
+    np.testing.assert_allclose(prev["w"], [0.0, 1.0], rtol=1e-6)
+    assert int(k) == 2
+    # later version: alpha = 4^(-4/5) mixes the momentum; by hand in NumPy
+    a = 4.0 ** -0.8
+    assert float(alpha_at(3)) == pytest.approx(a)
+    d0, t = np.array([1.0, 0.0]), np.array([0.0, 0.0])
+    for g in (np.array([3.0, 4.0]), np.array([0.0, 1.0])):  # arrival order 0, 1
+        d0 = (1 - a) * d0 + a * g
+        t = t + 2.0 * d0 / np.linalg.norm(d0)
+    out, _, d, _ = server_steps(theta, theta, {"w": jnp.array([1.0, 0.0])}, jnp.int32(3), 2.0, deltas,
+                                jnp.array([0, 1]), 3)
+    np.testing.assert_allclose(out["w"], t, rtol=1e-5)
+    np.testing.assert_allclose(d["w"], d0, rtol=1e-5)
+
+
+def test_afedpg_orders_by_compute_time_and_calibrates_eta_to_the_median_norm():
+    strategy = make_afedpg()
+    net = lambda p: {"params": {"w": p}, "masks": {"w": jnp.ones(p.shape, bool)}}
+    server = {"global": {"actor": net(jnp.zeros(2)), "critic": net(jnp.zeros(1))}, "theta_prev": {"w": jnp.zeros(2)},
+              "d": {"w": jnp.zeros(2)}, "k": jnp.int32(0), "eta": jnp.float32(0.0), "rounds": jnp.int32(0)}
+    payloads = {"actor": net(jnp.array([[3.0, 4.0], [0.0, 1.0], [0.0, 2.0]])), "critic": net(jnp.ones((3, 1))),
+                "compute_time": jnp.array([3.0, 1.0, 2.0])}
+    server2, global_payload = strategy.aggregate(server, payloads, jnp.ones(3))
+    assert float(server2["eta"]) == pytest.approx(2.0)  # median of the norms 5, 1, 2
+    # arrivals 1, 2, 0 with alpha 1 and eta 2: [0, 2], then [0, 4], then + 2 [3, 4] / 5
+    np.testing.assert_allclose(global_payload["actor"]["params"]["w"], [1.2, 5.6], rtol=1e-6)
+    assert int(server2["k"]) == 3
+
+
+@pytest.mark.parametrize("method", ["Ours+FRL", "Ours+FedKL", "Ours+FRD", "Ours+AFedPG"])
 def test_variants_run_and_st_budgets_stay_exact(method):
-    config = small_config(method=method, rounds=3, local_steps=8,
+    # both modules on: the method's own path, ST's pruning of what it shares and AM inside the client
+    config = small_config(method=method, rounds=3, local_steps=8, td3=TD3Config(hidden=8, batch_size=4, warmup_steps=4),
                           sparse=SparseConfig(sparsity=0.5, topology_interval=3))
     env = make_env(config)
     fed = make_federation(config, env, make_strategy(config, env))

@@ -2,13 +2,14 @@
 from fdrl_jax.strategies.base import Strategy, average_network, is_network, uniform_weights
 import dataclasses
 
+from fdrl_jax.strategies.afedpg import make_afedpg
 from fdrl_jax.strategies.fedkl import make_fedkl
 from fdrl_jax.strategies.frd import make_frd
 from fdrl_jax.strategies.frl import make_frl
 from fdrl_jax.strategies.qavg import make_qavg
 from fdrl_jax.strategies.sparse_training import with_sparse_training
 
-BASE_STRATEGIES = {"qavg": make_qavg, "frl": make_frl, "fedkl": make_fedkl, "frd": make_frd}
+BASE_STRATEGIES = {"qavg": make_qavg, "frl": make_frl, "fedkl": make_fedkl, "frd": make_frd, "afedpg": make_afedpg}
 
 
 NEEDS_ENV = ("frd",)  # factories that take (config, env) first
@@ -40,6 +41,7 @@ __all__ = [
     "make_frl",
     "make_fedkl",
     "make_frd",
+    "make_afedpg",
     "with_sparse_training",
     "make_strategy",
     "BASE_STRATEGIES",

@@ -23,6 +23,7 @@ class Strategy(NamedTuple):
 
     init_server(clients) -> server state, from the initial clients (leading K axis).
     init_client(agent) -> per-client strategy state (e.g. FedKL's beta/sigma), from the client's initial agent.
+    init_clients(clients) -> clients: a run-level pass over the initial clients (leading K), e.g. AFedPG's speeds.
     actor_terms(fed, td3, actor_params, actor_masks, batch) -> (extra actor loss, info), or None.
     after_actor(fed, td3, agent, batch) -> fed: per-client state update after each actor step, or None.
     upload(client, server) -> payload of one client (the server state as last broadcast, e.g. FRD's public states).
@@ -42,6 +43,7 @@ class Strategy(NamedTuple):
     weights: Callable[[Any], jax.Array]
     commit: Callable[[Any, dict], Any] = lambda server, global_payload: server
     init_client: Callable[[Any], Any] = lambda agent: None
+    init_clients: Callable[[Any], Any] = lambda clients: clients
     actor_terms: Callable | None = None
     after_actor: Callable | None = None
     doc: dict = {}
