@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import threading
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Callable, Mapping
 
 import jax
@@ -88,7 +88,6 @@ class HostTask(Task):
 
     pool: EnvPool | None = None
     host: bool = True
-    obs_dtype: Any = field(default=np.float32)
 
     def open(self, key, params, handle=None):
         h = jnp.asarray(-1 if handle is None else handle, jnp.int32)
