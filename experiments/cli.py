@@ -5,6 +5,7 @@ before the whole configuration has been validated.
 """
 from __future__ import annotations
 
+import argparse
 import sys
 
 from fdrl_jax.config import Config, ConfigError, validate
@@ -42,8 +43,6 @@ def _parser() -> OneLineParser:
 
 
 def _names(text: str) -> list[str]:
-    import argparse
-
     import envs
 
     names = [t.strip() for t in text.split(",") if t.strip()]
@@ -54,8 +53,6 @@ def _names(text: str) -> list[str]:
 
 
 def _positive_ints(text: str) -> list[int]:
-    import argparse
-
     try:
         values = [int(t) for t in text.split(",")]
     except ValueError:

@@ -10,7 +10,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from fdrl_jax.strategies.base import (Strategy, adopt_global, average_network, broadcast_global_actor, is_network,
+from fdrl_jax.strategies.base import (Strategy, adopt_global, average_network, broadcast_global_actor,
                                       uniform_weights)
 
 
@@ -18,11 +18,6 @@ def sample_weights(clients) -> jax.Array:
     """n_k / sum n_k with n_k the client's number of stored samples (all equal when clients step in lockstep)."""
     n = clients.buffer.size.astype(jnp.float32)
     return jnp.where(jnp.sum(n) > 0, n / jnp.maximum(jnp.sum(n), 1.0), uniform_weights(clients))
-
-
-def weighted_tree_mean(tree, weights: jax.Array):
-    w = weights / jnp.sum(weights)
-    return jax.tree.map(lambda x: jnp.tensordot(w.astype(x.dtype), x, axes=1), tree)
 
 
 def make_frl(average: str = "mean") -> Strategy:
@@ -41,8 +36,8 @@ def make_frl(average: str = "mean") -> Strategy:
         return {"global": jax.tree.map(lambda x: x[0], payloads)}
 
     def aggregate(server, payloads, weights):
-        global_payload = {n: average_network(v, weights, average) if is_network(v) else weighted_tree_mean(v, weights)
-                          for n, v in payloads.items()}
+        # all four entries are networks (targets gated by the online masks)
+        global_payload = {n: average_network(v, weights, average) for n, v in payloads.items()}
         return server, global_payload
 
     return Strategy(
