@@ -98,6 +98,20 @@ class FRDConfig:
 
 
 @dataclass(frozen=True)
+class SCCDConfig:
+    """SCCD's collaborative distillation of split critics (baselines.md)."""
+
+    td_weight: float | None = None  # p of p * TD + (1 - p) * MSE; None = 0.2 on LunarLander, else 0.1
+    critic_steps: int = 20  # client critic steps after each download
+    pseudo_samples: int = 256  # pseudo-features per head per client and round
+    distill_epochs: int = 10  # server epochs over the pooled pseudo-data
+    distill_lr: float = 1e-3
+    distill_weight_decay: float = 1e-2
+    target_tau: float = 0.01  # targets toward the averaged actor and the distilled heads, once per round
+    late_actor_fraction: float = 0.25  # last fraction of rounds with one extra -Q1 actor step per round
+
+
+@dataclass(frozen=True)
 class AFedPGConfig:
     """AFedPG's server steps (baselines.md)."""
 
@@ -126,6 +140,7 @@ class Config:
     fedkl: FedKLConfig = field(default_factory=FedKLConfig)
     frd: FRDConfig = field(default_factory=FRDConfig)
     afedpg: AFedPGConfig = field(default_factory=AFedPGConfig)
+    sccd: SCCDConfig = field(default_factory=SCCDConfig)
 
     def replace(self, **changes: Any) -> "Config":
         return dataclasses.replace(self, **changes)
@@ -144,10 +159,12 @@ class Config:
         return dataclasses.asdict(self)
 
 
-DISPLAY_NAMES = {"qavg": "QAvg", "frl": "FRL", "fedkl": "FedKL", "frd": "FRD", "afedpg": "AFedPG"}
+DISPLAY_NAMES = {"qavg": "QAvg", "frl": "FRL", "fedkl": "FedKL", "frd": "FRD", "afedpg": "AFedPG", "sccd": "SCCD"}
 AUX_STEP_FRACTION = 0.1
 TD3_DEFAULTS = {"actor_lr": 3e-4, "critic_lr": 3e-4, "gamma": 0.99, "warmup_steps": 1000}
-METHOD_ALIASES = {"fedavg": "qavg", "qavg": "qavg", "frl": "frl", "fedkl": "fedkl", "frd": "frd", "afedpg": "afedpg"}
+METHOD_ALIASES = {"fedavg": "qavg", "qavg": "qavg", "frl": "frl", "fedkl": "fedkl", "frd": "frd", "afedpg": "afedpg",
+                  "sccd": "sccd"}
+SCCD_TD_WEIGHT = {"lunarlander": 0.2}  # SCCD's p per task; 0.1 elsewhere
 PREFIXES = {"ours": (True, True), "st": (True, False), "am": (False, True)}
 
 
@@ -251,6 +268,19 @@ def validate(config: Config) -> Config:
     for name in ("public_states", "distill_steps", "distill_batch"):
         _check(getattr(d, name) >= 1, f"frd.{name}", f"got {getattr(d, name)}; must be an integer >= 1")
     _check(d.coef > 0, "frd.coef", f"got {d.coef}; must be > 0")
+    c = config.sccd
+    if c.td_weight is None:
+        config = config.replace(sccd=dataclasses.replace(c, td_weight=SCCD_TD_WEIGHT.get(config.task, 0.1)))
+        c = config.sccd
+    _check(0 <= c.td_weight <= 1, "sccd.td_weight", f"got {c.td_weight}; must be in [0, 1]")
+    for name in ("critic_steps", "pseudo_samples", "distill_epochs"):
+        _check(getattr(c, name) >= 1, f"sccd.{name}", f"got {getattr(c, name)}; must be an integer >= 1")
+    for name in ("distill_lr", "target_tau"):
+        _check(getattr(c, name) > 0, f"sccd.{name}", f"got {getattr(c, name)}; must be > 0")
+    _check(c.target_tau <= 1, "sccd.target_tau", f"got {c.target_tau}; must be in (0, 1]")
+    _check(c.distill_weight_decay >= 0, "sccd.distill_weight_decay", f"got {c.distill_weight_decay}; must be >= 0")
+    _check(0 <= c.late_actor_fraction <= 1, "sccd.late_actor_fraction",
+           f"got {c.late_actor_fraction}; must be in [0, 1]")
     _check(k.snapshot_interval >= 1, "fedkl.snapshot_interval", f"got {k.snapshot_interval}; must be an integer >= 1")
     if e.physics not in ("auto", "none"):
         names = [p.strip() for p in e.physics.split(",")]

@@ -75,16 +75,48 @@ class QNetwork(nn.Module):
         return q[..., 0]
 
 
-# The two TD3 critics stacked on a leading axis of size 2 (one batched matmul for both). Its variables
-# are QNetwork's with that leading axis, so `critic[0]` applies as a plain QNetwork (Q1).
-DoubleCritic = nn.vmap(
-    QNetwork,
-    variable_axes={"params": 0, "masks": 0},
-    split_rngs={"params": True, "masks": True},
-    in_axes=None,
-    out_axes=0,
-    axis_size=2,
-)
+class Features(nn.Module):
+    """ReLU layers without an output layer: x -> relu(W_1 x) -> ... (the last hidden activations)."""
+
+    widths: Sequence[int]
+    xi: float | None = None
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        for w in self.widths:
+            x = nn.relu(SparseDense(w, self.xi)(x))
+        return x
+
+
+class SplitQNetwork(nn.Module):
+    """SCCD's split critic: a local feature block (s, a) -> H -> H ("features", never sent) and a shared
+    head H -> H -> 1 ("head"). The two sub-trees apply on their own as `Features` and `SparseMLP`."""
+
+    hidden: int = 256
+    xi: float | None = None
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
+        features = Features((self.hidden, self.hidden), self.xi, name="features")(jnp.concatenate([obs, action], -1))
+        q, _ = SparseMLP((self.hidden,), 1, self.xi, name="head")(features)
+        return q[..., 0]
+
+
+def double(q_network: type[nn.Module]) -> type[nn.Module]:
+    """The two TD3 critics stacked on a leading axis of size 2 (one batched matmul for both). Its
+    variables are `q_network`'s with that leading axis, so `critic[0]` applies as one network (Q1)."""
+    return nn.vmap(
+        q_network,
+        variable_axes={"params": 0, "masks": 0},
+        split_rngs={"params": True, "masks": True},
+        in_axes=None,
+        out_axes=0,
+        axis_size=2,
+    )
+
+
+DoubleCritic = double(QNetwork)
+DoubleSplitCritic = double(SplitQNetwork)
 
 
 class AuxModel(nn.Module):

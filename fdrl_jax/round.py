@@ -54,8 +54,10 @@ def make_federation(config: Config, env: DynamicEnv, strategy: Strategy) -> Fede
         clients, train = jax.vmap(client.local_phase, in_axes=(0, None), axis_name="clients")(state.clients, t0)
         payloads = jax.vmap(strategy.upload, in_axes=(0, None))(clients, state.server)
         server, global_payload = strategy.aggregate(state.server, payloads, strategy.weights(clients))
-        server = strategy.commit(server, global_payload)
+        server, global_payload = strategy.commit(server, global_payload, payloads)
         clients = jax.vmap(strategy.download, in_axes=(0, None, None))(clients, global_payload, server)
+        if strategy.after_download is not None:
+            clients = jax.vmap(strategy.after_download, in_axes=(0, None, None))(clients, global_payload, server)
 
         eval_key = jax.random.fold_in(state.key, round_index)
         actors = strategy.eval_actor(server, clients)

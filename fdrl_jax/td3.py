@@ -12,7 +12,7 @@ import optax
 from flax import struct
 
 from fdrl_jax.config import Config
-from fdrl_jax.networks import Actor, AuxModel, DoubleCritic, QNetwork, init_sparse
+from fdrl_jax.networks import Actor, AuxModel, DoubleCritic, DoubleSplitCritic, QNetwork, SplitQNetwork, init_sparse
 from fdrl_jax.replay import Batch
 from fdrl_jax.sparse import apply_masks, er_xi
 
@@ -53,8 +53,8 @@ class TD3(NamedTuple):
     """Static pieces of a client's learner: modules, optimizers and hyperparameters."""
 
     actor: Actor
-    critic: Any  # DoubleCritic
-    q1: QNetwork
+    critic: Any  # DoubleCritic, or DoubleSplitCritic for SCCD
+    q1: QNetwork | SplitQNetwork
     aux: AuxModel | None
     actor_opt: optax.GradientTransformation
     critic_opt: optax.GradientTransformation
@@ -71,12 +71,15 @@ class TD3(NamedTuple):
 
 
 def make_td3(config: Config, obs_dim: int, act_dim: int, max_action: float) -> TD3:
+    """The learner of `config`. SCCD's critics are split into a local feature block and a shared head
+    (one layer deeper than TD3's); every other method uses TD3's (s, a) -> H -> H -> 1 critics."""
     t = config.td3
     xi = er_xi(config.sparse.sparsity, t.hidden) if config.st and config.sparse.sparsity > 0 else None
+    split = config.method == "sccd"
     return TD3(
         actor=Actor(act_dim, max_action, t.hidden, xi),
-        critic=DoubleCritic(t.hidden, xi),
-        q1=QNetwork(t.hidden, xi),
+        critic=(DoubleSplitCritic if split else DoubleCritic)(t.hidden, xi),
+        q1=(SplitQNetwork if split else QNetwork)(t.hidden, xi),
         aux=AuxModel(t.hidden, xi) if config.am else None,
         actor_opt=optax.adam(t.actor_lr),
         critic_opt=optax.adam(t.critic_lr),

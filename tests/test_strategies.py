@@ -100,7 +100,7 @@ def test_frd_averages_actions_and_distillation_pulls_each_actor_to_them():
         return float(jnp.mean((mu - 0.7) ** 2))
 
     client = jax.tree.map(lambda x: x[0], state.clients)
-    after = strategy.download(client, target, server)
+    after = strategy.after_download(strategy.download(client, target, server), target, server)
     assert gap(after) < 0.5 * gap(client)
     np.testing.assert_array_equal(after.agent.critic.params["SparseMLP_0"]["SparseDense_0"]["kernel"],
                                   client.agent.critic.params["SparseMLP_0"]["SparseDense_0"]["kernel"])  # local
@@ -141,19 +141,30 @@ def test_afedpg_orders_by_compute_time_and_calibrates_eta_to_the_median_norm():
     assert int(server2["k"]) == 3
 
 
-@pytest.mark.parametrize("method", ["Ours+FRL", "Ours+FedKL", "Ours+FRD", "Ours+AFedPG"])
-def test_variants_run_and_st_budgets_stay_exact(method):
-    # both modules on: the method's own path, ST's pruning of what it shares and AM inside the client
-    config = small_config(method=method, rounds=3, local_steps=8, td3=TD3Config(hidden=8, batch_size=4, warmup_steps=4),
+VARIANTS = [prefix + base for base in ("QAvg", "FRL", "AFedPG", "SCCD", "FRD", "FedKL")
+            for prefix in ("", "ST+", "AM+", "Ours+")]
+
+
+@pytest.mark.parametrize("method", VARIANTS)
+def test_every_variant_runs_on_pendulum_and_layer_budgets_stay_exact_every_round(method):
+    # the method's own path, ST's pruning of what it shares, AM inside the client: one compiled round
+    config = small_config(method=method, rounds=2, local_steps=8, td3=TD3Config(hidden=8, batch_size=4, warmup_steps=4),
                           sparse=SparseConfig(sparsity=0.5, topology_interval=3))
     env = make_env(config)
     fed = make_federation(config, env, make_strategy(config, env))
-    chunk = jax.jit(make_chunk_fn(fed.round, 3, config.rounds))
+    chunk = jax.jit(make_chunk_fn(fed.round, 1, config.rounds))
     state = jax.jit(jax.vmap(fed.init))(jax.random.split(jax.random.key(0), 1))
-    state, metrics = chunk(state, 0)
-    assert np.all(np.isfinite(np.asarray(metrics["eval_return"])))
+    nets = lambda s: {n: getattr(s.clients.agent, n).masks for n in ("actor", "critic", "aux")
+                      if getattr(s.clients.agent, n) is not None}
+    budgets = sparse.layer_counts(nets(state))
+    assert ("aux" in budgets) == config.am
+    for r in range(config.rounds):
+        state, metrics = chunk(state, r)
+        assert np.all(np.isfinite(np.asarray(metrics["eval_return"])))
+        assert np.all(np.asarray(metrics["critic_loss_n"]) > 0)  # past warm-up: every client learned
+        counts = sparse.layer_counts(nets(state))  # (runs, clients) per layer: exact, for every client
+        jax.tree.map(np.testing.assert_array_equal, counts, budgets)
     if config.st:
-        counts = sparse.layer_counts(jax.tree.map(lambda x: x[0], state.clients.agent.actor.masks))
-        init_counts = sparse.layer_counts(jax.tree.map(lambda x: x[0], jax.jit(jax.vmap(fed.init))(
-            jax.random.split(jax.random.key(0), 1)).clients.agent.actor.masks))
-        assert jax.tree.all(jax.tree.map(lambda a, b: bool(jnp.all(a == b)), counts, init_counts))
+        first = sparse.layer_counts(jax.tree.map(lambda x: x[0, 0], nets(state)))
+        hidden = first["actor"]["SparseMLP_0"]["SparseDense_1"]["kernel"]
+        assert int(hidden) == sparse.er_count(8, 8, sparse.er_xi(0.5, 8))  # 50% of the 8x8 hidden layer

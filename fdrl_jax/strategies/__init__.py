@@ -1,23 +1,23 @@
 """Federated strategies behind one interface; ST wraps any of them."""
-from fdrl_jax.strategies.base import Strategy, average_network, is_network, uniform_weights
 import dataclasses
 
+from fdrl_jax.strategies.base import Strategy, average_network, is_network, uniform_weights
 from fdrl_jax.strategies.afedpg import make_afedpg
 from fdrl_jax.strategies.fedkl import make_fedkl
 from fdrl_jax.strategies.frd import make_frd
 from fdrl_jax.strategies.frl import make_frl
 from fdrl_jax.strategies.qavg import make_qavg
+from fdrl_jax.strategies.sccd import make_sccd
 from fdrl_jax.strategies.sparse_training import with_sparse_training
 
-BASE_STRATEGIES = {"qavg": make_qavg, "frl": make_frl, "fedkl": make_fedkl, "frd": make_frd, "afedpg": make_afedpg}
-
-
-NEEDS_ENV = ("frd",)  # factories that take (config, env) first
+BASE_STRATEGIES = {"qavg": make_qavg, "frl": make_frl, "fedkl": make_fedkl, "frd": make_frd, "afedpg": make_afedpg,
+                   "sccd": make_sccd}
+NEEDS_ENV = ("frd", "sccd")  # factories that take (config, env) first
 
 
 def make_strategy(config, env=None) -> Strategy:
     """The config's method, wrapped by ST when `config.st` (AM acts inside the client update).
-    `env`: the clients' environment, needed by FRD (its public states)."""
+    `env`: the clients' environment, needed by FRD (its public states) and SCCD (its split critics)."""
     options = dataclasses.asdict(getattr(config, config.method)) if hasattr(config, config.method) else {}
     options["average"] = config.sparse.average if config.st else "mean"
     factory = BASE_STRATEGIES[config.method]
@@ -42,6 +42,7 @@ __all__ = [
     "make_fedkl",
     "make_frd",
     "make_afedpg",
+    "make_sccd",
     "with_sparse_training",
     "make_strategy",
     "BASE_STRATEGIES",

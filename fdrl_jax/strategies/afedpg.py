@@ -93,10 +93,10 @@ def make_afedpg(average: str = "mean", eta: float = 0.0, eta_decay: float = 1.0,
         server = {**server, "theta_prev": theta_prev, "d": d, "k": k, "eta": eta_now, "rounds": server["rounds"] + 1}
         return server, {"actor": actor, "critic": average_network(payloads["critic"], weights, average)}
 
-    def commit(server, global_payload):
+    def commit(server, global_payload, payloads):
         masks = global_payload["actor"]["masks"]  # after ST's pruning: keep the server's vectors on them
         return {**server, "global": global_payload, "theta_prev": apply_masks(server["theta_prev"], masks),
-                "d": apply_masks(server["d"], masks)}
+                "d": apply_masks(server["d"], masks)}, global_payload
 
     def download(client, global_payload, server):
         theta, masks = global_payload["actor"]["params"], global_payload["actor"]["masks"]

@@ -28,8 +28,11 @@ class Strategy(NamedTuple):
     after_actor(fed, td3, agent, batch) -> fed: per-client state update after each actor step, or None.
     upload(client, server) -> payload of one client (the server state as last broadcast, e.g. FRD's public states).
     aggregate(server, payloads (K, ...), weights (K,)) -> (server, global payload).
-    commit(server, global payload) -> server: records the final global payload (after ST's pruning).
-    download(client, global payload, server) -> client.
+    commit(server, global payload, payloads) -> (server, global payload): the server's last step, after ST's
+        pruning: records the global model (SCCD also distils its head there, within the pruned masks).
+    download(client, global payload, server) -> client: adopt what was sent (ST re-syncs masks after it).
+    after_download(client, global payload, server) -> client: local steps on what was adopted (FRD's and
+        SCCD's distillation), or None.
     eval_actor(server, clients) -> actor variables with leading K: what each client's env evaluates.
     weights(clients) -> (K,) aggregation weights.
     """
@@ -41,7 +44,9 @@ class Strategy(NamedTuple):
     download: Callable[[Any, dict, Any], Any]
     eval_actor: Callable[[Any, Any], dict]
     weights: Callable[[Any], jax.Array]
-    commit: Callable[[Any, dict], Any] = lambda server, global_payload: server
+    commit: Callable[[Any, dict, dict], tuple[Any, dict]] = lambda server, global_payload, payloads: (
+        server, global_payload)
+    after_download: Callable | None = None
     init_client: Callable[[Any], Any] = lambda agent: None
     init_clients: Callable[[Any], Any] = lambda clients: clients
     actor_terms: Callable | None = None
@@ -78,6 +83,11 @@ def average_network(variables: dict, weights: jax.Array, mode: str = "mean") -> 
     elif mode != "mean":
         raise ValueError(f"average: got {mode!r}; allowed: mean, holders")
     return {"params": summed, "masks": masks}
+
+
+def record_global(server: Any, global_payload: dict, payloads: dict) -> tuple[Any, dict]:
+    """`commit` of the methods whose server keeps only the last global model."""
+    return {"global": global_payload}, global_payload
 
 
 def broadcast_global_actor(server: Any, clients: Any) -> dict:

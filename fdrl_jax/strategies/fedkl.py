@@ -19,7 +19,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from fdrl_jax.strategies.base import Strategy, adopt_global, average_network, broadcast_global_actor
+from fdrl_jax.strategies.base import (Strategy, adopt_global, average_network, broadcast_global_actor,
+                                      record_global)
 from fdrl_jax.strategies.frl import sample_weights
 
 
@@ -94,7 +95,7 @@ def make_fedkl(average: str = "mean", policy_std: float = 0.1, kl_target: float 
         aggregate=aggregate,
         download=download,
         eval_actor=broadcast_global_actor,
-        commit=lambda server, global_payload: {"global": global_payload},
+        commit=record_global,
         weights=sample_weights,
         init_client=init_client,
         actor_terms=actor_terms,

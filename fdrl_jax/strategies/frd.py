@@ -53,7 +53,7 @@ def make_frd(config, env: DynamicEnv, average: str = "mean", public_states: int 
         w = weights / jnp.sum(weights)
         return server, {"actions": jnp.tensordot(w, payloads["actions"], axes=1)}
 
-    def download(client, global_payload, server):
+    def distill_actions(client, global_payload, server):
         states, target = server["public_states"], global_payload["actions"]
         key, k_steps = jax.random.split(client.key)
 
@@ -74,7 +74,8 @@ def make_frd(config, env: DynamicEnv, average: str = "mean", public_states: int 
         init_server=init_server,
         upload=upload,
         aggregate=aggregate,
-        download=download,
+        download=lambda client, global_payload, server: client,  # nothing to adopt: no weights are sent
+        after_download=distill_actions,
         eval_actor=lambda server, clients: clients.agent.actor.variables,
         weights=uniform_weights,
         doc={

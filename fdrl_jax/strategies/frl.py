@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 
 from fdrl_jax.strategies.base import (Strategy, adopt_global, average_network, broadcast_global_actor,
-                                      uniform_weights)
+                                      record_global, uniform_weights)
 
 
 def sample_weights(clients) -> jax.Array:
@@ -47,7 +47,7 @@ def make_frl(average: str = "mean") -> Strategy:
         aggregate=aggregate,
         download=lambda client, global_payload, server: adopt_global(client, global_payload, reset_targets=False),
         eval_actor=broadcast_global_actor,
-        commit=lambda server, global_payload: {"global": global_payload},
+        commit=record_global,
         weights=sample_weights,
         doc={
             "mapping": "ours: the citation (Chen 2024) could not be pinned to one paper",

@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import jax
 
-from fdrl_jax.strategies.base import Strategy, adopt_global, average_network, broadcast_global_actor, uniform_weights
+from fdrl_jax.strategies.base import (Strategy, adopt_global, average_network, broadcast_global_actor, record_global,
+                                      uniform_weights)
 
 
 def make_qavg(average: str = "mean") -> Strategy:
@@ -31,7 +32,7 @@ def make_qavg(average: str = "mean") -> Strategy:
         aggregate=aggregate,
         download=lambda client, global_payload, server: adopt_global(client, global_payload, reset_targets=True),
         eval_actor=broadcast_global_actor,
-        commit=lambda server, global_payload: {"global": global_payload},
+        commit=record_global,
         weights=uniform_weights,
         doc={
             "weights": "uniform 1/K [code]",
