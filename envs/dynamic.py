@@ -59,6 +59,9 @@ class DynamicEnv:
     noise_mode: str = "additive"
     noise_features: int = 0  # m, for "append"
     varied: tuple[str, ...] | None = None
+    # psi as a leaf of each client's centre ("obs_noise") instead of a constant, so that runs with different
+    # noise levels share one compiled program (the runner sets the leaf per run)
+    noise_leaf: bool = False
 
     def __post_init__(self):
         if self.noise_mode not in NOISE_MODES:
@@ -89,12 +92,15 @@ class DynamicEnv:
         return self.task.max_episode_steps
 
     def sample_centre(self, key: jax.Array) -> Params:
-        """A client's centre scales, one per varied parameter."""
+        """A client's centre scales, one per varied parameter (and psi, with `noise_leaf`)."""
         keys = jax.random.split(key, max(len(self.varying), 1))
-        return {
+        centre = {
             name: jax.random.uniform(k, (), minval=1 - self.spread, maxval=1 + self.spread)
             for name, k in zip(self.varying, keys)
         }
+        if self.noise_leaf:
+            centre["obs_noise"] = jnp.asarray(self.obs_noise, jnp.result_type(float))
+        return centre
 
     def episode_params(self, key: jax.Array, centre: Params) -> Params:
         keys = jax.random.split(key, max(len(self.varying), 1))
@@ -105,15 +111,16 @@ class DynamicEnv:
             params[name] = params[name] * scale
         return params
 
-    def noisy(self, key: jax.Array, obs: jax.Array) -> jax.Array:
+    def noisy(self, key: jax.Array, obs: jax.Array, centre: Params) -> jax.Array:
         """What the client observes: obs + psi * N(0, I), or obs with psi * N(0, I_m) appended."""
+        psi = centre["obs_noise"] if self.noise_leaf else self.obs_noise
         if self.noise_mode == "append":
             if self.noise_features == 0:
                 return obs
-            return jnp.concatenate([obs, self.obs_noise * jax.random.normal(key, (self.noise_features,), obs.dtype)])
-        if isinstance(self.obs_noise, (int, float)) and self.obs_noise == 0:
+            return jnp.concatenate([obs, psi * jax.random.normal(key, (self.noise_features,), obs.dtype)])
+        if isinstance(psi, (int, float)) and psi == 0:
             return obs
-        return obs + self.obs_noise * jax.random.normal(key, obs.shape, obs.dtype)
+        return obs + psi * jax.random.normal(key, obs.shape, obs.dtype)
 
     def reset(self, key: jax.Array, centre: Params, like: EpisodeState | None = None) -> EpisodeState:
         """A new episode with physics drawn around `centre`. `like`: an episode state whose host
@@ -125,7 +132,7 @@ class DynamicEnv:
         else:
             physics = self.task.reset(kr, params)
             obs = self.task.observe(physics, params)
-        obs = self.noisy(jax.random.fold_in(key, _RESET_NOISE), obs)
+        obs = self.noisy(jax.random.fold_in(key, _RESET_NOISE), obs, centre)
         return EpisodeState(physics, params, jnp.zeros((), jnp.int32), obs)
 
     def step(
@@ -141,7 +148,7 @@ class DynamicEnv:
         if getattr(self.task, "host", False):
             return self._host_step(key, state, action, centre, t, time_up)
         physics, reward, terminated = self.task.step(state.physics, action, state.params)
-        next_obs = self.noisy(jax.random.fold_in(key, _STEP_NOISE), self.task.observe(physics, state.params))
+        next_obs = self.noisy(jax.random.fold_in(key, _STEP_NOISE), self.task.observe(physics, state.params), centre)
         truncated = time_up & ~terminated
         done = terminated | truncated
         cont = EpisodeState(physics, state.params, t, next_obs)
@@ -158,8 +165,8 @@ class DynamicEnv:
             state.physics, action, time_up, kr, next_params
         )
         done = terminated | truncated
-        next_obs = self.noisy(jax.random.fold_in(key, _STEP_NOISE), next_obs)
-        reset_obs = self.noisy(jax.random.fold_in(key, _RESET_NOISE), reset_obs)
+        next_obs = self.noisy(jax.random.fold_in(key, _STEP_NOISE), next_obs, centre)
+        reset_obs = self.noisy(jax.random.fold_in(key, _RESET_NOISE), reset_obs, centre)
         new_state = EpisodeState(
             state.physics,
             jax.tree.map(lambda n, o: jnp.where(done, n, o), next_params, state.params),

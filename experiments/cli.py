@@ -1,20 +1,34 @@
-"""`fdrl` command line. `fdrl run` trains one configuration (all seeds batched) and writes a run folder.
+"""`fdrl` command line.
 
-Bad input exits with status 2 and one line naming the field and what is allowed; nothing is written
-before the whole configuration has been validated.
+`fdrl run` trains one configuration (all seeds batched); `fdrl table N` runs a paper table and `fdrl grid
+FILE` a TOML grid (cells sharing a compiled program batched); `fdrl report FOLDER` writes tables and plots;
+`fdrl bench-envs` times the environments. Bad input exits with status 2 and one line naming the field and
+what is allowed; nothing is written before the whole configuration has been validated.
 """
 from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from fdrl_jax.config import Config, ConfigError, validate
 from experiments.args import OneLineParser, add_dataclass_flags, build_dataclass
 
 
+def _run_control(p: argparse.ArgumentParser, out_default: str | None) -> None:
+    p.add_argument("--out", default=out_default, help=f"folder of the run folders (default: {out_default})")
+    p.add_argument("--no-progress", action="store_true", help="no live progress bar; one line per chunk")
+    p.add_argument("--force", action="store_true", help="rerun finished cells and start unfinished ones over")
+    p.add_argument("--resume", action="store_true", help="continue unfinished cells from their last checkpoint")
+    p.add_argument("--checkpoint-every", type=_non_negative_int, default=0, metavar="ROUNDS",
+                   help="save the whole round state every ROUNDS rounds (0 = only on Ctrl-C when set; default 0)")
+    p.add_argument("--tensorboard", action="store_true", help="also write TensorBoard event files (tensorboardX)")
+
+
 def _parser() -> OneLineParser:
     parser = OneLineParser(prog="fdrl", description="Federated deep RL with self-regulating training.")
-    sub = parser.add_subparsers(dest="command", parser_class=OneLineParser, metavar="{run,bench-envs}")
+    sub = parser.add_subparsers(dest="command", parser_class=OneLineParser,
+                                metavar="{run,table,grid,report,bench-envs}")
     run = sub.add_parser(
         "run",
         help="train one configuration; defaults: Ours+QAvg on Pendulum, 5 clients",
@@ -22,9 +36,27 @@ def _parser() -> OneLineParser:
         "Ours+QAvg) or a base method with --st/--no-st and --am/--no-am.",
     )
     add_dataclass_flags(run, Config)
-    run.add_argument("--out", default="runs", help="folder that receives the run folder (default: runs)")
-    run.add_argument("--name", default=None, help="run folder name (default: time-label-task)")
-    run.add_argument("--no-progress", action="store_true", help="no live progress bar")
+    _run_control(run, "runs")
+    run.add_argument("--name", default=None, help="run folder name (default: time-label-task; give one to --resume)")
+    table = sub.add_parser("table", help="run one of the paper's tables (5 seeds a cell, batched where possible)",
+                           description="Tables: 1 MuJoCo x psi, 2 Gym tasks, 3 ST/AM ablation, 4 sparsity, 5 clients.")
+    table.add_argument("number", type=int, help="1, 2, 3, 4 or 5")
+    table.add_argument("--scale", type=float, default=1.0, help="multiply rounds and warm-up by this, in (0, 1]")
+    table.add_argument("--only", type=_patterns, default=None,
+                       help="comma list of cell-name patterns (substring or glob), e.g. pendulum,*ours+sccd*")
+    table.add_argument("--seeds", type=int, default=5, help="seeds per cell (default: 5)")
+    table.add_argument("--report", action="store_true", help="write the report when the table is done")
+    _run_control(table, None)
+    grid = sub.add_parser("grid", help="run the cells of a TOML grid file", description="See experiments/grid.py.")
+    grid.add_argument("file", help="the grid's TOML file")
+    grid.add_argument("--only", type=_patterns, default=None, help="comma list of cell-name patterns")
+    grid.add_argument("--report", action="store_true", help="write the report when the grid is done")
+    _run_control(grid, None)
+    report = sub.add_parser("report", help="tables (Markdown, CSV) and learning curves of a folder of runs")
+    report.add_argument("folder")
+    report.add_argument("--out", default=None, help="where to write (default: the folder itself)")
+    report.add_argument("--iqm", action="store_true", help="add the IQM over seeds with 95%% bootstrap intervals")
+    report.add_argument("--no-plots", action="store_true")
     bench = sub.add_parser(
         "bench-envs",
         help="environment steps per second and compile time per task and batch size",
@@ -50,6 +82,20 @@ def _names(text: str) -> list[str]:
     if not names or bad:
         raise argparse.ArgumentTypeError(f"unknown task {bad[0] if bad else text!r}; allowed: {', '.join(sorted(envs.TASKS))}")
     return names
+
+
+def _patterns(text: str) -> list[str]:
+    return [t.strip() for t in text.split(",") if t.strip()]
+
+
+def _non_negative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}")
+    return value
 
 
 def _positive_ints(text: str) -> list[int]:
@@ -79,24 +125,72 @@ def main(argv: list[str] | None = None) -> int:
             sys.stderr.write(f"fdrl bench-envs: error: {err}\n")
             return 2
         return 0
-    out, name, no_progress = args.pop("out"), args.pop("name"), args.pop("no_progress")
+    if command == "report":
+        return _report(args["folder"], args["out"], args["iqm"], not args["no_plots"])
+    control = {k: args.pop(k) for k in ("no_progress", "force", "resume", "checkpoint_every", "tensorboard")}
+    out, prog = args.pop("out"), f"fdrl {command}"
     try:
-        config = validate(build_dataclass(Config, args))
+        if command == "run":
+            name = args.pop("name")
+            config = validate(build_dataclass(Config, args))
+            cells, out = None, out
+        elif command == "table":
+            from experiments.presets import table_cells
+
+            cells = table_cells(args["number"], scale=args["scale"], seeds=_seeds(args["seeds"]), only=args["only"])
+            out = out or f"runs/table{args['number']}"
+        else:
+            from experiments.grid import load_grid
+            from experiments.presets import matches
+
+            cells = [c for c in load_grid(args["file"]) if matches(c.name, args["only"])]
+            if not cells:
+                raise ConfigError("only", f"no cell of {args['file']} matches {','.join(args['only'])!r}")
+            out = out or f"runs/{Path(args['file']).stem}"
     except ConfigError as err:
-        sys.stderr.write(f"fdrl run: error: {err}\n")
+        sys.stderr.write(f"{prog}: error: {err}\n")
         return 2
-    from experiments.runner import run  # heavy imports only after the arguments are known to be good
-
+    # heavy imports only after the arguments are known to be good
     from envs import TaskUnavailable
+    from experiments.runner import Interrupted, RunError, run, run_cells
+
+    kw = dict(progress=not control["no_progress"], force=control["force"], resume=control["resume"],
+              checkpoint_every=control["checkpoint_every"], tensorboard=control["tensorboard"])
+    try:
+        if cells is None:
+            run(config, out, name, **kw)
+            return 0
+        _, errors = run_cells(cells, out, **kw)
+    except (TaskUnavailable, RunError) as err:
+        sys.stderr.write(f"{prog}: error: {err}\n")
+        return getattr(err, "code", 2)
+    except Interrupted as err:
+        sys.stderr.write(f"{prog}: {err}\n")
+        return 130
+    except KeyboardInterrupt:
+        sys.stderr.write(f"{prog}: interrupted; the rounds finished so far are in metrics.jsonl\n")
+        return 130
+    if args.get("report"):
+        _report(out, None, False, True)
+    return max((e.code for e in errors), default=0)
+
+
+def _seeds(n: int) -> int:
+    if n < 1:
+        raise ConfigError("seeds", f"got {n}; must be an integer >= 1")
+    return n
+
+
+def _report(folder, out, iqm, plots) -> int:
+    from experiments.report import ReportError, write_report
 
     try:
-        run(config, out, name, progress=not no_progress)
-    except TaskUnavailable as err:
-        sys.stderr.write(f"fdrl run: error: {err}\n")
+        paths = write_report(folder, out, with_iqm=iqm, plots=plots)
+    except ReportError as err:
+        sys.stderr.write(f"fdrl report: error: {err}\n")
         return 2
-    except KeyboardInterrupt:
-        sys.stderr.write("fdrl run: interrupted; the rounds finished so far are in metrics.jsonl\n")
-        return 130
+    for p in paths:
+        print(p)
     return 0
 
 

@@ -1,17 +1,22 @@
-"""The host loop of a run group: init, jitted chunks of rounds, logging, files. Side effects live here.
+"""The host loop of a run group: init, jitted chunks of rounds, files, checkpoints. Side effects live here.
 
-Seeds are the outer vmapped `runs` axis; each chunk of rounds is one jitted call compiled once.
-Files (under the run folder): config.json (resolved config, strategy choices, versions, device,
-sparsity), metrics.jsonl (one line per round and seed), summary.json.
+A *cell* is one configuration with all its seeds, written to one run folder (experiments.store). Cells
+whose configs differ only in seed, number of seeds or observation-noise level share one compiled program:
+`group_cells` puts them in one *group*, whose runs (every seed of every cell) are the outer vmapped
+`runs` axis; psi becomes a per-run leaf of the clients' centres. Each chunk of rounds is one jitted call,
+compiled once per group.
+
+Failure handling: a non-finite loss stops its group with a message naming cell, seed, client and round
+(other groups still run); Ctrl-C finishes the chunk in flight, writes its rows, checkpoints and exits.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
-import re
 import platform
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -26,34 +31,64 @@ from fdrl_jax.config import Config, local_steps, validate
 from fdrl_jax.replay import replay_bytes
 from fdrl_jax.round import make_chunk_fn, make_federation
 from fdrl_jax.strategies import make_strategy
+from experiments.checkpoint import Checkpoints
+from experiments.store import FINAL_WINDOW, RunFolder, final_return, per_round_returns, safe_name
 
-FINAL_WINDOW = 10  # the paper's final return: mean over the last 10 rounds
-
-
-def final_return(per_round: np.ndarray) -> np.ndarray:
-    """(rounds, seeds) mean-over-clients returns -> (seeds,) final returns."""
-    return per_round[-FINAL_WINDOW:].mean(axis=0)
+LOSS_NAMES = ("critic_loss", "actor_loss", "q", "aux_l1", "aux_l2")
 
 
-def _unique_dir(root: Path, name: str) -> Path:
-    path, i = root / name, 1
-    while path.exists():
-        path, i = root / f"{name}-{i}", i + 1
-    return path
+class CellSpec(NamedTuple):
+    """Where a cell sits in a report: `row` (label and setting), `column` (task), the paper's value."""
+
+    table: int | None
+    row: str
+    column: str
+    setting: str  # "obs_noise=1", "sparsity=0.7", "clients=10", a grid's axes, or ""
+    paper: tuple[float, float] | None = None
+    index: int = 0  # position in its table or grid (report order)
 
 
-def _layer_sparsity(clients) -> dict[str, Any]:
-    """Per-network, per-layer sparsity of run 0, client 0."""
-    agent = jax.tree.map(lambda x: x[0, 0], clients.agent)
+class Cell(NamedTuple):
+    name: str  # run folder name under the output root
+    config: Config  # validated
+    spec: CellSpec | None = None
+
+
+class RunError(Exception):
+    """A run group could not go on. `code`: the exit status, 2 for what the user must change (an
+    unfinished folder without --resume, ...), 3 for a failed run (a non-finite loss)."""
+
+    def __init__(self, message: str, code: int = 2):
+        super().__init__(message)
+        self.code = code
+
+
+class Interrupted(Exception):
+    """Ctrl-C: the rounds so far are written and checkpointed."""
+
+
+def group_key(config: Config) -> Config:
+    return config.replace(seed=0, seeds=1, env=dataclasses.replace(config.env, obs_noise=0.0))
+
+
+def group_cells(cells: list[Cell]) -> list[list[Cell]]:
+    """Cells sharing one compiled program, in first-appearance order."""
+    groups: dict[Config, list[Cell]] = {}
+    for cell in cells:
+        groups.setdefault(group_key(cell.config), []).append(cell)
+    return list(groups.values())
+
+
+def _layer_sparsity(agent) -> dict[str, Any]:
     out = {"actor": sparse.sparsity_report(agent.actor.masks), "critic": sparse.sparsity_report(agent.critic.masks)}
     if agent.aux is not None:
         out["aux"] = sparse.sparsity_report(agent.aux.masks)
     return out
 
 
-def _round_record(metrics: dict, i: int, seed: int, round_index: int) -> dict:
+def _round_record(metrics: dict, run: int, i: int, seed: int, round_index: int) -> dict:
     row: dict[str, Any] = {"round": round_index, "seed": seed}
-    per_client = {k: np.asarray(v[seed, i]) for k, v in metrics.items()}
+    per_client = {k: np.asarray(v[run, i]) for k, v in metrics.items()}
     row["eval_return"] = float(per_client["eval_return"].mean())
     row["eval_return_clients"] = [float(x) for x in per_client["eval_return"]]
     for name, v in per_client.items():
@@ -66,101 +101,256 @@ def _round_record(metrics: dict, i: int, seed: int, round_index: int) -> dict:
     return row
 
 
-def run(config: Config, out_root: str | Path = "runs", name: str | None = None, console: Console | None = None,
-        progress: bool = True) -> dict:
-    """Validate, run all seeds batched, write the run folder; returns the summary."""
-    config = validate(config)
-    console = console or Console()
-    env = make_env(config.task, config.env)  # raises TaskUnavailable before anything is written
-    strategy = make_strategy(config, env)
-    fed = make_federation(config, env, strategy)
-    chunk_rounds = min(config.chunk_rounds, config.rounds)
-    chunk = jax.jit(
-        make_chunk_fn(fed.round, chunk_rounds, config.rounds), donate_argnums=0
-    )
-    keys = jax.random.split(jax.random.key(config.seed), config.seeds)
-    state = jax.jit(jax.vmap(fed.init))(keys)
+def first_non_finite(metrics: dict) -> tuple[str, int, int, int] | None:
+    """(loss name, run, chunk round, client) of the first non-finite loss, in round order."""
+    hits = []
+    for name in LOSS_NAMES:
+        if name not in metrics:
+            continue
+        bad = ~np.isfinite(metrics[name]) & (metrics[name + "_n"] > 0)
+        for run, i, client in zip(*np.nonzero(bad)):
+            hits.append((int(i), int(run), int(client), name))
+    if not hits:
+        return None
+    i, run, client, name = min(hits)
+    return name, run, i, client
 
-    default_name = f"{time.strftime('%Y%m%d-%H%M%S')}-{config.label.lower()}-{config.task}"
-    out = _unique_dir(Path(out_root), name or re.sub(r"[^A-Za-z0-9._+-]", "_", default_name))
-    out.mkdir(parents=True)
-    buffer_bytes = replay_bytes(jax.tree.map(lambda x: x[0, 0], state.clients.buffer))
-    meta = {
+
+def _meta(cell: Cell, strategy, agent, buffer, group: list[Cell]) -> dict:
+    config = cell.config
+    spec = cell.spec or CellSpec(None, config.label, config.task, "")
+    return {
         "config": config.to_dict(),
+        "cell": spec._asdict(),
         "label": config.label,
         "local_steps": local_steps(config),
         "strategy": {"name": strategy.name, **strategy.doc},
         "aux_l1_reading": config.aux.l1 if config.am else None,
         "effective_sparsity": config.effective_sparsity,
-        "sparsity": _layer_sparsity(state.clients),
-        "replay_bytes_per_client": buffer_bytes,
+        "sparsity": _layer_sparsity(agent),
+        "replay_bytes_per_client": replay_bytes(buffer),
+        "batched_with": [c.name for c in group],
         "versions": {"fdrl_jax": fdrl_jax.__version__, "jax": jax.__version__, "python": platform.python_version()},
         "device": str(jax.devices()[0].device_kind),
         "backend": jax.default_backend(),
     }
-    (out / "config.json").write_text(json.dumps(meta, indent=2))
-    console.print(f"[bold]{config.label}[/] on {config.task}: {config.clients} clients × {config.seeds} seed(s), "
-                  f"{config.rounds} rounds × {local_steps(config)} steps → {out}")
-    total = meta["sparsity"]
-    console.print("sparsity: " + ", ".join(f"{n} {r['total']:.1%}" for n, r in total.items()))
 
-    per_round = []  # (seeds,) mean eval return per round
+
+def _tensorboard(folder: Path):
+    try:
+        from tensorboardX import SummaryWriter
+    except ImportError as err:
+        raise RunError("--tensorboard needs tensorboardX: pip install 'fdrl_jax[tensorboard]'") from err
+    return SummaryWriter(str(folder / "tensorboard"))
+
+
+def run_group(group: list[Cell], out_root: str | Path, *, force: bool = False, resume: bool = False,
+              checkpoint_every: int = 0, progress: bool = True, tensorboard: bool = False,
+              console: Console | None = None, on_chunk: Callable[[int], None] | None = None) -> list[dict]:
+    """Run the cells of one group (see `group_cells`) batched; returns their summaries (finished cells'
+    existing summaries included). `on_chunk(rounds_done)` is called as each chunk's results arrive; a
+    KeyboardInterrupt raised there is handled as Ctrl-C is (tests use it to interrupt at a given round)."""
+    console = console or Console()
+    folders = [RunFolder(Path(out_root) / safe_name(c.name)) for c in group]
+    todo = [(c, f) for c, f in zip(group, folders) if force or not f.finished(c.config.to_dict())]
+    for c, f in zip(group, folders):
+        if (c, f) not in todo:
+            console.print(f"[dim]skip {c.name}: finished ({f.summary_path}); --force reruns it[/]")
+    if not todo:
+        return [f.summary() for f in folders]
+    for c, f in todo:
+        recorded = f.recorded_config()
+        if force:
+            continue
+        if recorded is not None and recorded != c.config.to_dict():
+            raise RunError(f"{f.path} holds a run of another configuration; --force overwrites it, or choose "
+                           "another output folder")
+        if f.started() and not resume:
+            raise RunError(f"{f.path} holds an unfinished run; pass --resume to continue it or --force to start over")
+
+    config = todo[0][0].config
+    psis = {c.config.env.obs_noise for c, _ in todo}
+    env = make_env(config.task, config.env)  # raises TaskUnavailable before anything is written
+    if len(psis) > 1:
+        env = dataclasses.replace(env, noise_leaf=True)
+    if getattr(env.task, "host", False) and (checkpoint_every or resume):
+        raise RunError(f"checkpoints: {config.task} is stepped on the host (gymnasium), whose environment state "
+                       "cannot be saved; run it without --checkpoint-every/--resume")
+    strategy = make_strategy(config, env)
+    fed = make_federation(config, env, strategy)
+    chunk_rounds = min(config.chunk_rounds, config.rounds)
+    chunk = jax.jit(make_chunk_fn(fed.round, chunk_rounds, config.rounds), donate_argnums=0)
+
+    seeds = [c.config.seeds for c, _ in todo]
+    offsets = np.cumsum([0] + seeds)
+    keys = jnp.concatenate([jax.random.split(jax.random.key(c.config.seed), c.config.seeds) for c, _ in todo])
+    if env.noise_leaf:  # each run's psi, in the clients' centres from the first reset on
+        psi = np.concatenate([np.full(s, c.config.env.obs_noise, np.float32) for (c, _), s in zip(todo, seeds)])
+        state = jax.jit(jax.vmap(fed.init))(keys, jnp.asarray(psi))
+    else:
+        state = jax.jit(jax.vmap(fed.init))(keys)
+
+    cell_slice = lambda tree, j: jax.tree.map(lambda x: x[offsets[j]:offsets[j + 1]], tree)
+    start = 0
+    checkpoints = [Checkpoints(f.checkpoint_path) for _, f in todo] if (checkpoint_every or resume) else []
+    if resume and all(ck.latest() is not None for ck in checkpoints):
+        steps = [set(ck.manager.all_steps()) for ck in checkpoints]
+        common = set.intersection(*steps)
+        if not common:
+            raise RunError(f"--resume: the checkpoints of {', '.join(c.name for c, _ in todo)} share no round")
+        start = max(common)
+        parts = [ck.restore(cell_slice(state, j), start)[1] for j, ck in enumerate(checkpoints)]
+        state = jax.tree.map(lambda *xs: jnp.concatenate(xs), *parts)
+        console.print(f"resuming {', '.join(c.name for c, _ in todo)} at round {start + 1}")
+    elif resume and any(f.started() for _, f in todo):
+        console.print("[yellow]--resume: no checkpoint found; starting over[/]")
+
+    agent0, buffer0 = jax.tree.map(lambda x: x[0, 0], state.clients.agent), jax.tree.map(lambda x: x[0, 0], state.clients.buffer)
+    per_round, last_row, logs, writers = [], [], [], []
+    for (c, f), s in zip(todo, seeds):
+        f.path.mkdir(parents=True, exist_ok=True)
+        f.summary_path.unlink(missing_ok=True)  # a forced or resumed cell is unfinished until its new summary
+        f.write_json("config.json", _meta(c, strategy, agent0, buffer0, group))
+        rows = f.truncate_rows(start)
+        per_round.append(per_round_returns(rows, s))
+        last_row.append(rows[-1] if rows else None)
+        logs.append(f.metrics_path.open("a"))
+        writers.append(_tensorboard(f.path) if tensorboard else None)
+    names = ", ".join(c.name for c, _ in todo)
+    console.print(f"[bold]{config.label}[/] on {config.task}: {config.clients} clients × {sum(seeds)} run(s) "
+                  f"({names}), {config.rounds} rounds × {local_steps(config)} steps → {out_root}")
+
     t_start = time.perf_counter()
-    compiled = chunk.lower(state, 0).compile()  # compiled once; every chunk reuses it
+    compiled = chunk.lower(state, start).compile()
     compile_s = time.perf_counter() - t_start
-    steady_s = 0.0  # wall time of the chunks after the first (no warm-up effects)
+    steady_s, steady_rounds = 0.0, 0
+    steps_per_round = local_steps(config) * config.clients * sum(seeds)
     columns = [TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total} rounds"),
+               TextColumn("{task.fields[speed]}"), TextColumn("return {task.fields[ret]}"),
                TimeElapsedColumn(), TimeRemainingColumn()]
-    with (out / "metrics.jsonl").open("w") as log, Progress(*columns, console=console, disable=not progress,
-                                                             transient=True) as bar:
-        task = bar.add_task("training", total=config.rounds)
-        for start in range(0, config.rounds, chunk_rounds):
-            t0 = time.perf_counter()
-            state, metrics = compiled(state, start)
-            metrics = jax.tree.map(np.asarray, metrics)  # synchronises with the device
-            if start > 0:
-                steady_s += time.perf_counter() - t0
-            for i in range(min(chunk_rounds, config.rounds - start)):
-                r = start + i
-                rows = [_round_record(metrics, i, s, r) for s in range(config.seeds)]
-                for row in rows:
-                    log.write(json.dumps(row) + "\n")
-                ret = np.array([row["eval_return"] for row in rows])
-                per_round.append(ret)
-                up = rows[0]["upload_bytes_sparse"] / 1e3
-                critic = rows[0].get("critic_loss")
-                critic = f"{critic:8.3f}" if critic is not None else " warm-up"
-                console.print(f"round {r + 1:4d}/{config.rounds}  return {ret.mean():9.2f}"
-                              + (f" ± {ret.std():.2f}" if config.seeds > 1 else "")
-                              + f"  critic {critic}  upload {up:.1f} kB")
-                bar.advance(task)
-            log.flush()
+    last_saved = start
+
+    def save(next_round):
+        for j, ck in enumerate(checkpoints):
+            ck.save(next_round, cell_slice(state, j))
+
+    try:
+        with Progress(*columns, console=console, disable=not progress, transient=True) as bar:
+            task = bar.add_task(config.label, total=config.rounds, completed=start, speed="", ret="")
+            for chunk_start in range(start, config.rounds, chunk_rounds):
+                t0, out, interrupted = time.perf_counter(), None, False
+                try:
+                    out = compiled(state, chunk_start)
+                    metrics = jax.tree.map(np.asarray, out[1])  # synchronises with the device
+                    if on_chunk is not None:
+                        on_chunk(chunk_start + min(chunk_rounds, config.rounds - chunk_start))
+                except KeyboardInterrupt:  # the chunk in flight finishes, then it is written and saved
+                    if out is None:
+                        raise
+                    metrics, interrupted = jax.tree.map(np.asarray, out[1]), True
+                state = out[0]
+                if chunk_start > start:
+                    steady_s, steady_rounds = steady_s + time.perf_counter() - t0, steady_rounds + chunk_rounds
+                n = min(chunk_rounds, config.rounds - chunk_start)
+                bad = first_non_finite(jax.tree.map(lambda x: x[:, :n], metrics))
+                n_ok = n if bad is None else bad[2]
+                for j, (c, _) in enumerate(todo):
+                    for i in range(n_ok):
+                        rows = [_round_record(metrics, offsets[j] + s, i, s, chunk_start + i) for s in range(seeds[j])]
+                        logs[j].write("".join(json.dumps(r) + "\n" for r in rows))
+                        per_round[j].append(np.array([r["eval_return"] for r in rows]))
+                        last_row[j] = rows[0]
+                        if writers[j] is not None:
+                            for r in rows:
+                                writers[j].add_scalar(f"eval_return/seed{r['seed']}", r["eval_return"], r["round"] + 1)
+                    logs[j].flush()
+                if bad is not None:
+                    name, run, i, client = bad
+                    j = int(np.searchsorted(offsets, run, side="right") - 1)
+                    kept = f"last good checkpoint: round {last_saved}" if checkpoints and last_saved else "no checkpoint kept"
+                    raise RunError(f"{todo[j][0].name} seed {run - offsets[j]}: non-finite {name} at round "
+                                   f"{chunk_start + i + 1}, client {client}; run group stopped ({kept})", code=3)
+                done = chunk_start + n
+                if steady_s > 0:
+                    speed = f"{steady_rounds * steps_per_round / steady_s:,.0f} env steps/s"
+                else:
+                    speed = ""
+                ret = np.mean(per_round[0][-1])
+                bar.update(task, completed=done, speed=speed, ret=f"{ret:.1f}")
+                if not progress:
+                    console.print(f"round {done:4d}/{config.rounds}  return {ret:9.2f}  {speed}")
+                if checkpoints and (interrupted or done - last_saved >= checkpoint_every or done == config.rounds):
+                    save(done)
+                    last_saved = done
+                if interrupted:
+                    raise Interrupted(f"interrupted after round {done}; checkpoint saved, continue with --resume"
+                                      if checkpoints else f"interrupted after round {done}; rounds so far are in "
+                                      "metrics.jsonl (no checkpoint: --checkpoint-every)")
+    finally:
+        for log in logs:
+            log.close()
+        for w in writers:
+            if w is not None:
+                w.close()
+        for ck in checkpoints:
+            ck.close()
+
     wall = time.perf_counter() - t_start
-    finals = final_return(np.stack(per_round))
-    last = rows[0]
-    summary = {
-        "label": config.label,
-        "task": config.task,
-        "final_return_mean": float(finals.mean()),
-        "final_return_std": float(finals.std()),
-        "final_return_seeds": [float(x) for x in finals],
-        "wall_seconds": wall,
-        "compile_seconds": compile_s,
-        "rounds_per_second": (config.rounds - chunk_rounds) / steady_s if steady_s > 0 else None,
-        "client_updates_per_second": ((config.rounds - chunk_rounds) * local_steps(config) * config.clients
-                                      * config.seeds / steady_s) if steady_s > 0 else None,
-        "device": meta["device"],
-        "rounds": config.rounds,
-        "upload_bytes_dense": last["upload_bytes_dense"],
-        "upload_bytes_sparse": last["upload_bytes_sparse"],
-        "download_bytes_dense": last["download_bytes_dense"],
-        "download_bytes_sparse": last["download_bytes_sparse"],
-        "run_dir": str(out),
-    }
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    std = f" ± {summary['final_return_std']:.2f}" if config.seeds > 1 else ""
-    speed = f"   {summary['rounds_per_second']:.2f} rounds/s" if summary["rounds_per_second"] else ""
-    console.print(f"[bold]final return[/] (mean of the last {min(FINAL_WINDOW, config.rounds)} rounds): "
-                  f"{summary['final_return_mean']:.2f}{std}   wall {wall:.1f} s (compile {compile_s:.1f} s){speed}"
-                  f"   → {out}")
-    return summary
+    summaries = []
+    for j, ((c, f), s) in enumerate(zip(todo, seeds)):
+        finals = final_return(np.stack(per_round[j]))
+        last = last_row[j]
+        summary = {
+            "label": c.config.label,
+            "task": c.config.task,
+            "obs_noise": c.config.env.obs_noise,
+            "final_return_mean": float(finals.mean()),
+            "final_return_std": float(finals.std()),
+            "final_return_seeds": [float(x) for x in finals],
+            "final_window": min(FINAL_WINDOW, config.rounds),
+            "wall_seconds": wall,
+            "compile_seconds": compile_s,
+            "rounds_per_second": steady_rounds / steady_s if steady_s > 0 else None,
+            "client_updates_per_second": steady_rounds * steps_per_round / steady_s if steady_s > 0 else None,
+            "batched_runs": sum(seeds),
+            "resumed_at_round": start or None,
+            "device": str(jax.devices()[0].device_kind),
+            "rounds": config.rounds,
+            **{k: last[k] for k in ("upload_bytes_dense", "upload_bytes_sparse", "download_bytes_dense",
+                                    "download_bytes_sparse")},
+            "run_dir": str(f.path),
+        }
+        f.write_json("summary.json", summary)
+        summaries.append(summary)
+        std = f" ± {summary['final_return_std']:.2f}" if s > 1 else ""
+        console.print(f"[bold]{c.name}[/] final return (mean of the last {summary['final_window']} rounds): "
+                      f"{summary['final_return_mean']:.2f}{std}   wall {wall:.1f} s (compile {compile_s:.1f} s) → {f.path}")
+    done_names = {c.name for c, _ in todo}
+    return [f.summary() if c.name not in done_names else summaries[[x.name for x, _ in todo].index(c.name)]
+            for c, f in zip(group, folders)]
+
+
+def run_cells(cells: list[Cell], out_root: str | Path, **kw) -> tuple[list[dict], list[RunError]]:
+    """Every group in turn; a group that fails does not stop the others. Returns (summaries, errors)."""
+    summaries, errors = [], []
+    console = kw.setdefault("console", Console())
+    for group in group_cells(cells):
+        try:
+            summaries += run_group(group, out_root, **kw)
+        except RunError as err:
+            console.print(f"[red]error:[/] {err}")
+            errors.append(err)
+    return summaries, errors
+
+
+def run(config: Config, out_root: str | Path = "runs", name: str | None = None, console: Console | None = None,
+        progress: bool = True, **kw) -> dict:
+    """Validate and run one configuration (all seeds batched) into `out_root/name`; returns its summary."""
+    config = validate(config)
+    name = name or f"{time.strftime('%Y%m%d-%H%M%S')}-{config.label.lower()}-{config.task}"
+    if not (kw.get("resume") or kw.get("force")):  # never overwrite another run: take the next free name
+        root, i, base = Path(out_root), 1, name
+        while (root / safe_name(name)).exists() and RunFolder(root / safe_name(name)).recorded_config() != \
+                config.to_dict():
+            name, i = f"{base}-{i}", i + 1
+    return run_group([Cell(name, config)], out_root, console=console, progress=progress, **kw)[0]

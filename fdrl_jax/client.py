@@ -39,7 +39,7 @@ METRIC_NAMES = ("critic_loss", "q", "actor_loss", "aux_l1", "aux_l2", "aux_j1", 
 
 class ClientFns(NamedTuple):
     td3: TD3
-    init: Callable[[jax.Array, jax.Array, jax.Array], ClientState]
+    init: Callable[..., ClientState]
     step: Callable[[ClientState, jax.Array], tuple[ClientState, dict]]
     local_phase: Callable[[ClientState, jax.Array], tuple[ClientState, dict]]
 
@@ -93,10 +93,13 @@ def make_client_update(config: Config, env: DynamicEnv, strategy: Strategy) -> C
     warmup, delay = t_cfg.warmup_steps, t_cfg.policy_delay
     max_a = env.max_action
 
-    def init(weight_key: jax.Array, client_key: jax.Array, centre_key: jax.Array) -> ClientState:
+    def init(weight_key: jax.Array, client_key: jax.Array, centre_key: jax.Array, obs_noise=None) -> ClientState:
+        """`obs_noise`: this run's psi, for an env with `noise_leaf` (else the env's constant is used)."""
         k_mask, k_env, k_state = jax.random.split(client_key, 3)
         k_eval = jax.random.fold_in(k_env, 1)
         centre = env.sample_centre(centre_key)
+        if obs_noise is not None and env.noise_leaf:
+            centre = {**centre, "obs_noise": jnp.asarray(obs_noise, centre["obs_noise"].dtype)}
         agent = init_agent(td3, weight_key, k_mask)
         env_state = env.reset(k_env, centre)
         return ClientState(

@@ -40,11 +40,12 @@ def make_federation(config: Config, env: DynamicEnv, strategy: Strategy) -> Fede
     n_local = local_steps(config)
     k = config.clients
 
-    def init(key: jax.Array) -> FedState:
-        """One run: shared initial weights (the server's model), per-client masks, physics and streams."""
+    def init(key: jax.Array, obs_noise: jax.Array | None = None) -> FedState:
+        """One run: shared initial weights (the server's model), per-client masks, physics and streams.
+        `obs_noise`: the run's psi when the env keeps it as a leaf (`DynamicEnv.noise_leaf`)."""
         k_weights, k_clients, k_centres, k_run = jax.random.split(key, 4)
-        clients = jax.vmap(client.init, in_axes=(None, 0, 0))(
-            k_weights, jax.random.split(k_clients, k), jax.random.split(k_centres, k)
+        clients = jax.vmap(client.init, in_axes=(None, 0, 0, None))(
+            k_weights, jax.random.split(k_clients, k), jax.random.split(k_centres, k), obs_noise
         )
         clients = strategy.init_clients(clients)
         return FedState(clients, strategy.init_server(clients), k_run)

@@ -1,0 +1,149 @@
+"""`fdrl report <folder>`: the paper-format table of a folder of finished runs, curves and (optionally) IQMs.
+
+Writes `report.md` (one table per paper table, or one for runs outside the presets: mean ± std over seeds
+of the final return, the paper's value beside it), `report.csv` (one line per run) and one learning-curve
+plot per table and task (`curves-<table>-<task>.png`: mean over seeds with a ± std band). With `iqm`,
+the interquartile mean over seeds and its 95% bootstrap interval (rliable's point estimate; seeds resampled
+with replacement) are added to both files.
+"""
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+
+from experiments.presets import TITLES
+from experiments.store import RunFolder, per_round_returns
+
+
+class ReportError(ValueError):
+    pass
+
+
+def load_runs(folder: Path) -> tuple[list[dict], list[str]]:
+    """(finished runs, names of unfinished ones) under `folder`."""
+    runs, unfinished = [], []
+    for path in sorted(p for p in folder.iterdir() if (p / "config.json").exists()):
+        f = RunFolder(path)
+        meta = json.loads((path / "config.json").read_text())
+        if not f.summary_path.exists():
+            unfinished.append(path.name)
+            continue
+        cell = meta.get("cell") or {"table": None, "row": meta["label"], "column": meta["config"]["task"],
+                                    "setting": "", "paper": None}
+        runs.append({"name": path.name, "cell": cell, "summary": f.summary(), "folder": f,
+                     "seeds": meta["config"]["seeds"]})
+    runs.sort(key=lambda r: (r["cell"]["table"] or 0, r["cell"].get("index", 0), r["name"]))
+    return runs, unfinished
+
+
+def iqm(values) -> float:
+    """Interquartile mean: the mean after cutting 25% of the values at each end (scipy's trim_mean, as rliable)."""
+    from scipy.stats import trim_mean
+
+    return float(trim_mean(np.asarray(values, np.float64), 0.25))
+
+
+def iqm_interval(values, resamples: int = 2000, seed: int = 0) -> tuple[float, float]:
+    rng = np.random.default_rng(seed)
+    x = np.asarray(values, np.float64)
+    stats = [iqm(rng.choice(x, size=len(x), replace=True)) for _ in range(resamples)]
+    return float(np.percentile(stats, 2.5)), float(np.percentile(stats, 97.5))
+
+
+def _fmt(mean, std) -> str:
+    return f"{mean:.2f} ± {std:.2f}"
+
+
+def _curves(runs: list[dict], table_key: str, out: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths = []
+    for column in dict.fromkeys(r["cell"]["column"] for r in runs):
+        fig, ax = plt.subplots(figsize=(7, 4.2))
+        for r in (r for r in runs if r["cell"]["column"] == column):
+            curve = np.stack(per_round_returns(r["folder"].rows(), r["seeds"]))  # (rounds, seeds)
+            x = np.arange(1, len(curve) + 1)
+            mean, std = curve.mean(1), curve.std(1)
+            ax.plot(x, mean, label=r["cell"]["row"], lw=1.4)
+            ax.fill_between(x, mean - std, mean + std, alpha=0.2)
+        ax.set_xlabel("communication round")
+        ax.set_ylabel("return of the global model")
+        ax.set_title(f"{column} ({table_key})")
+        ax.legend(fontsize=7)
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        path = out / f"curves-{table_key}-{column}.png"
+        fig.savefig(path, dpi=120)
+        plt.close(fig)
+        paths.append(path)
+    return paths
+
+
+def write_report(folder: str | Path, out: str | Path | None = None, with_iqm: bool = False,
+                 plots: bool = True) -> list[Path]:
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise ReportError(f"folder: {folder} is not a directory")
+    runs, unfinished = load_runs(folder)
+    if not runs:
+        raise ReportError(f"folder: no finished run under {folder} (a run is finished once its summary.json exists)")
+    out = Path(out) if out else folder
+    out.mkdir(parents=True, exist_ok=True)
+    for r in runs:
+        if with_iqm:
+            seeds = r["summary"]["final_return_seeds"]
+            r["iqm"] = (iqm(seeds), *iqm_interval(seeds))
+    lines, written = [], []
+    tables = dict.fromkeys(r["cell"]["table"] for r in runs)
+    for table in tables:
+        members = [r for r in runs if r["cell"]["table"] == table]
+        key = f"t{table}" if table else "runs"
+        lines += [f"## {TITLES.get(table, 'Runs')}", ""]
+        columns = list(dict.fromkeys(r["cell"]["column"] for r in members))
+        rows = list(dict.fromkeys(r["cell"]["row"] for r in members))
+        has_paper = any(r["cell"]["paper"] for r in members)
+        header = ["Method"] + [c + part for c in columns for part in ((" (ours)", " (paper)") if has_paper else ("",))]
+        if with_iqm:
+            header += [f"{c} IQM [95% CI]" for c in columns]
+        lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+        for row in rows:
+            cells = {r["cell"]["column"]: r for r in members if r["cell"]["row"] == row}
+            text = [row]
+            for c in columns:
+                r = cells.get(c)
+                text.append(_fmt(r["summary"]["final_return_mean"], r["summary"]["final_return_std"]) if r else "")
+                if has_paper:
+                    text.append(_fmt(*r["cell"]["paper"]) if r and r["cell"]["paper"] else "")
+            if with_iqm:
+                text += [f"{cells[c]['iqm'][0]:.2f} [{cells[c]['iqm'][1]:.2f}, {cells[c]['iqm'][2]:.2f}]"
+                         if c in cells else "" for c in columns]
+            lines.append("| " + " | ".join(text) + " |")
+        seeds = sorted({r["seeds"] for r in members})
+        lines += ["", f"Final return: mean of the global model's return over the last "
+                  f"{members[0]['summary'].get('final_window', 10)} rounds; mean ± std over {'/'.join(map(str, seeds))} "
+                  "seeds.", ""]
+        if plots:
+            written += _curves(members, key, out)
+    if unfinished:
+        lines += [f"Unfinished (no summary yet): {', '.join(unfinished)}", ""]
+    md = out / "report.md"
+    md.write_text("\n".join(lines))
+    fields = ["table", "row", "column", "setting", "mean", "std", "seeds", "paper_mean", "paper_std", "rounds",
+              "wall_seconds", "run"] + (["iqm", "iqm_low", "iqm_high"] if with_iqm else [])
+    path_csv = out / "report.csv"
+    with path_csv.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(fields)
+        for r in runs:
+            c, s = r["cell"], r["summary"]
+            paper = c["paper"] or (None, None)
+            w.writerow([c["table"], c["row"], c["column"], c["setting"], s["final_return_mean"], s["final_return_std"],
+                        r["seeds"], paper[0], paper[1], s["rounds"], s["wall_seconds"], r["name"]]
+                       + (list(r["iqm"]) if with_iqm else []))
+    return [md, path_csv, *written]

@@ -1,0 +1,89 @@
+"""The results store: one folder per run (a cell: one configuration, all its seeds).
+
+    <out>/<cell>/config.json     resolved config, strategy choices, library/JAX versions, device, sparsity
+    <out>/<cell>/metrics.jsonl   one line per round and seed
+    <out>/<cell>/summary.json    final returns and timings; written last, so it marks a finished run
+    <out>/<cell>/checkpoint/     orbax checkpoints of the cell's runs (with --checkpoint-every)
+
+A cell is finished when its summary exists and its recorded config equals the one asked for; a
+finished cell is skipped unless forced.
+"""
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+FINAL_WINDOW = 10  # the paper's final return: mean over the last 10 rounds
+
+
+def safe_name(name: str) -> str:
+    return re.sub(r"[^A-Za-z0-9._+-]", "_", name)
+
+
+def final_return(per_round: np.ndarray) -> np.ndarray:
+    """(rounds, seeds) mean-over-clients returns -> (seeds,) final returns."""
+    return per_round[-FINAL_WINDOW:].mean(axis=0)
+
+
+class RunFolder:
+    def __init__(self, path: Path):
+        self.path = Path(path)
+
+    @property
+    def summary_path(self) -> Path:
+        return self.path / "summary.json"
+
+    @property
+    def metrics_path(self) -> Path:
+        return self.path / "metrics.jsonl"
+
+    @property
+    def checkpoint_path(self) -> Path:
+        return self.path / "checkpoint"
+
+    def recorded_config(self) -> dict | None:
+        try:
+            return json.loads((self.path / "config.json").read_text())["config"]
+        except (OSError, ValueError, KeyError):
+            return None
+
+    def finished(self, config: dict) -> bool:
+        return self.summary_path.exists() and self.recorded_config() == config
+
+    def started(self) -> bool:
+        return self.metrics_path.exists() or self.checkpoint_path.exists()
+
+    def summary(self) -> dict:
+        return json.loads(self.summary_path.read_text())
+
+    def write_json(self, name: str, data: Any) -> None:
+        """Written to a temporary file and renamed, so a crash never leaves half a file."""
+        tmp = self.path / f".{name}.tmp"
+        tmp.write_text(json.dumps(data, indent=2))
+        tmp.replace(self.path / name)
+
+    def rows(self, before_round: int | None = None) -> list[dict]:
+        if not self.metrics_path.exists():
+            return []
+        rows = [json.loads(line) for line in self.metrics_path.read_text().splitlines() if line.strip()]
+        return [r for r in rows if before_round is None or r["round"] < before_round]
+
+    def truncate_rows(self, before_round: int) -> list[dict]:
+        """Keep the rows of the rounds before `before_round` (a resume point); returns them."""
+        rows = self.rows(before_round)
+        tmp = self.path / ".metrics.jsonl.tmp"
+        tmp.write_text("".join(json.dumps(r) + "\n" for r in rows))
+        tmp.replace(self.metrics_path)
+        return rows
+
+
+def per_round_returns(rows: list[dict], seeds: int) -> list[np.ndarray]:
+    """Rows -> one (seeds,) array of mean-over-clients returns per round, in round order."""
+    by_round: dict[int, np.ndarray] = {}
+    for r in rows:
+        by_round.setdefault(r["round"], np.zeros(seeds))[r["seed"]] = r["eval_return"]
+    return [by_round[k] for k in sorted(by_round)]

@@ -1,0 +1,140 @@
+"""The experiment layer: presets, grid validation, batching, resume, NaN handling, skip and reports."""
+import json
+import textwrap
+
+import numpy as np
+import pytest
+
+from experiments.cli import main
+from experiments.grid import load_grid
+from experiments.presets import table_cells
+from experiments.runner import Cell, Interrupted, RunError, run_cells, run_group
+from fdrl_jax.config import ConfigError, TD3Config
+from tests.helpers import small_config
+
+TINY = dict(method="QAvg", rounds=4, local_steps=5, chunk_rounds=1, seeds=2, clients=2,
+            td3=TD3Config(hidden=8, batch_size=4, warmup_steps=3))
+
+
+def _rows(folder):
+    return [json.loads(line) for line in (folder / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_presets_cover_the_papers_tables_with_its_numbers():
+    t1 = table_cells(1)
+    assert len(t1) == 5 * 3 * 6 and all(c.config.seeds == 5 for c in t1)
+    cell = next(c for c in t1 if c.name == "t1-hopper-ours+afedpg-obs_noise3")
+    assert cell.config.env.obs_noise == 3.0 and cell.config.local_steps is None and cell.config.rounds == 100
+    assert cell.config.method == "afedpg" and cell.config.st and cell.config.am
+    assert cell.spec.paper == (1670.02, 986.72)
+    t4 = table_cells(4, only=["pendulum-ours+fedkl"])
+    assert [c.config.sparse.sparsity for c in t4] == [0.5, 0.7, 0.9]
+    assert [c.spec.paper for c in t4] == [(-302.61, 171.84), (-311.28, 180.6), (-358.58, 182.84)]
+    t5 = table_cells(5, scale=0.1, only=["cartpole-sccd-clients15"])
+    assert len(t5) == 1 and t5[0].config.clients == 15 and t5[0].config.rounds == 50  # 500 x 0.1
+    assert {len(table_cells(n)) for n in (2, 3)} == {24, 12}
+    with pytest.raises(ConfigError, match="only: no cell of table 3 matches 'hopper'"):
+        table_cells(3, only=["hopper"])
+
+
+@pytest.mark.parametrize("body,needle", [
+    ('[base]\nclients = "five"', "clients: got 'five'; expected int"),
+    ('[base]\nbogus = 1', "bogus: unknown field; allowed:"),
+    ('[base.td3]\nhiden = 8', "td3.hiden: unknown field; allowed: actor_lr,"),
+    ('[grid]\n"env.obs_noise" = [0.0, -1.0]', "env.obs_noise: got -1.0; must be >= 0"),
+    ('[grid]\nmethod = "QAvg"', "grid.method: got 'QAvg'; expected a non-empty list"),
+    ('[base]\ntask = ', "is not valid TOML"),
+    ('[extra]\na = 1', "grid.extra: unknown top-level key"),
+])
+def test_bad_grid_files_exit_2_with_one_line_and_write_nothing(tmp_path, capsys, body, needle):
+    grid = tmp_path / "g.toml"
+    grid.write_text(body)
+    out = tmp_path / "out"
+    assert main(["grid", str(grid), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and needle in err, err
+    assert not out.exists()
+
+
+def test_bad_table_arguments_exit_2(capsys, tmp_path):
+    assert main(["table", "6", "--out", str(tmp_path / "t")]) == 2
+    assert "table: got 6; allowed: 1, 2, 3, 4, 5" in capsys.readouterr().err
+    assert main(["table", "3", "--scale", "2", "--out", str(tmp_path / "t")]) == 2
+    assert "scale: got 2.0; must be in (0, 1]" in capsys.readouterr().err
+    assert not (tmp_path / "t").exists()
+
+
+def test_resumed_run_equals_the_uninterrupted_one_exactly(tmp_path):
+    config = small_config(**TINY)
+    full = run_group([Cell("a", config)], tmp_path / "full", progress=False)[0]
+    stop = int(np.random.default_rng(7).integers(1, config.rounds))  # a random round before the end
+
+    def interrupt(done):
+        if done == stop:
+            raise KeyboardInterrupt
+
+    with pytest.raises(Interrupted, match=f"after round {stop}; checkpoint saved"):
+        run_group([Cell("a", config)], tmp_path / "cut", progress=False, checkpoint_every=100, on_chunk=interrupt)
+    assert len(_rows(tmp_path / "cut" / "a")) == stop * config.seeds
+    assert not (tmp_path / "cut" / "a" / "summary.json").exists()
+    with pytest.raises(RunError, match="holds an unfinished run; pass --resume"):
+        run_group([Cell("a", config)], tmp_path / "cut", progress=False)
+    resumed = run_group([Cell("a", config)], tmp_path / "cut", progress=False, resume=True, checkpoint_every=100)[0]
+    assert resumed["resumed_at_round"] == stop
+    assert _rows(tmp_path / "cut" / "a") == _rows(tmp_path / "full" / "a")  # every metric of every round, bit-equal
+    assert resumed["final_return_seeds"] == full["final_return_seeds"]
+
+
+def test_non_finite_loss_stops_its_group_names_it_and_keeps_the_rest(tmp_path):
+    good = small_config(**TINY)
+    # learning starts in round 3 (warm-up 12 steps at 5 a round); lr 1e38 overflows the first update
+    bad = small_config(**{**TINY, "td3": TD3Config(hidden=8, batch_size=4, warmup_steps=12, actor_lr=1e38,
+                                                   critic_lr=1e38)})
+    first = run_group([Cell("good", good)], tmp_path, progress=False)[0]
+    summaries, errors = run_cells([Cell("bad", bad), Cell("good", good)], tmp_path, progress=False, checkpoint_every=1)
+    assert len(errors) == 1 and errors[0].code == 3
+    assert "bad seed 0: non-finite" in str(errors[0]) and "at round 3, client 0" in str(errors[0])
+    assert "last good checkpoint: round 2" in str(errors[0])
+    assert sorted(p.name for p in (tmp_path / "bad" / "checkpoint").iterdir() if p.name.isdigit()) == ["1", "2"]
+    assert len(_rows(tmp_path / "bad")) == 2 * bad.seeds  # the rounds before the failure
+    assert summaries == [first]  # the finished cell was skipped, untouched
+
+
+def test_grid_batches_noise_levels_skips_finished_cells_and_reports(tmp_path, capsys):
+    grid = tmp_path / "g.toml"
+    grid.write_text(textwrap.dedent("""
+        name = "g"
+        [base]
+        task = "pendulum"
+        clients = 2
+        seeds = 2
+        rounds = 3
+        local_steps = 5
+        chunk_rounds = 3
+        [base.td3]
+        hidden = 8
+        batch_size = 4
+        warmup_steps = 3
+        [grid]
+        method = ["QAvg", "ST+QAvg"]
+        "env.obs_noise" = [0.0, 1.0]
+    """))
+    cells = load_grid(grid)
+    assert [c.name for c in cells] == ["g-pendulum-qavg-env.obs_noise0.0", "g-pendulum-qavg-env.obs_noise1.0",
+                                       "g-pendulum-st+qavg-env.obs_noise0.0", "g-pendulum-st+qavg-env.obs_noise1.0"]
+    out = tmp_path / "out"
+    assert main(["grid", str(grid), "--out", str(out), "--no-progress", "--report"]) == 0
+    meta = json.loads((out / cells[1].name / "config.json").read_text())
+    assert meta["batched_with"] == [cells[0].name, cells[1].name]  # two noise levels, one compiled program
+    run_group([Cell("alone", cells[1].config)], tmp_path / "alone", progress=False)
+    assert _rows(out / cells[1].name) == _rows(tmp_path / "alone" / "alone")  # batched = alone, bit for bit
+    report = (out / "report.md").read_text()
+    assert "| QAvg (env.obs_noise=1.0) |" in report and "| ST+QAvg (env.obs_noise=0.0) |" in report
+    assert len((out / "report.csv").read_text().splitlines()) == 5
+    assert (out / "curves-runs-pendulum.png").stat().st_size > 10_000
+    before = (out / cells[0].name / "summary.json").read_text()
+    capsys.readouterr()
+    assert main(["grid", str(grid), "--out", str(out), "--no-progress"]) == 0
+    assert capsys.readouterr().out.count("skip ") == 4
+    assert (out / cells[0].name / "summary.json").read_text() == before
+    assert main(["report", str(tmp_path / "nothing")]) == 2
