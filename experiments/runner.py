@@ -13,8 +13,10 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import platform
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, Callable, NamedTuple
 
@@ -144,12 +146,21 @@ def _tensorboard(folder: Path):
     return SummaryWriter(str(folder / "tensorboard"))
 
 
-def run_group(group: list[Cell], out_root: str | Path, *, force: bool = False, resume: bool = False,
-              checkpoint_every: int = 0, progress: bool = True, tensorboard: bool = False,
-              console: Console | None = None, on_chunk: Callable[[int], None] | None = None) -> list[dict]:
-    """Run the cells of one group (see `group_cells`) batched; returns their summaries (finished cells'
-    existing summaries included). `on_chunk(rounds_done)` is called as each chunk's results arrive; a
-    KeyboardInterrupt raised there is handled as Ctrl-C is (tests use it to interrupt at a given round)."""
+class Plan(NamedTuple):
+    """A group ready to compile and run: what is left to run of it and its program."""
+
+    group: list[Cell]
+    todo: list[tuple[Cell, RunFolder]]
+    env: Any
+    strategy: Any
+    fed: Any
+    chunk: Any  # the jitted chunk function
+    init_args: tuple  # (keys,) or (keys, psi): the runs' keys and noise levels
+
+
+def plan_group(group: list[Cell], out_root: str | Path, *, force: bool = False, resume: bool = False,
+               checkpoint_every: int = 0, console: Console | None = None) -> Plan | None:
+    """Check the group's folders and build its program; None when every cell is finished (and not forced)."""
     console = console or Console()
     folders = [RunFolder(Path(out_root) / safe_name(c.name)) for c in group]
     todo = [(c, f) for c, f in zip(group, folders) if force or not f.finished(c.config.to_dict())]
@@ -157,7 +168,7 @@ def run_group(group: list[Cell], out_root: str | Path, *, force: bool = False, r
         if (c, f) not in todo:
             console.print(f"[dim]skip {c.name}: finished ({f.summary_path}); --force reruns it[/]")
     if not todo:
-        return [f.summary() for f in folders]
+        return None
     for c, f in todo:
         recorded = f.recorded_config()
         if force:
@@ -169,9 +180,8 @@ def run_group(group: list[Cell], out_root: str | Path, *, force: bool = False, r
             raise RunError(f"{f.path} holds an unfinished run; pass --resume to continue it or --force to start over")
 
     config = todo[0][0].config
-    psis = {c.config.env.obs_noise for c, _ in todo}
     env = make_env(config.task, config.env)  # raises TaskUnavailable before anything is written
-    if len(psis) > 1:
+    if len({c.config.env.obs_noise for c, _ in todo}) > 1:
         env = dataclasses.replace(env, noise_leaf=True)
     if getattr(env.task, "host", False) and (checkpoint_every or resume):
         raise RunError(f"checkpoints: {config.task} is stepped on the host (gymnasium), whose environment state "
@@ -180,15 +190,46 @@ def run_group(group: list[Cell], out_root: str | Path, *, force: bool = False, r
     fed = make_federation(config, env, strategy)
     chunk_rounds = min(config.chunk_rounds, config.rounds)
     chunk = jax.jit(make_chunk_fn(fed.round, chunk_rounds, config.rounds), donate_argnums=0)
+    keys = jnp.concatenate([jax.random.split(jax.random.key(c.config.seed), c.config.seeds) for c, _ in todo])
+    init_args = (keys,)
+    if env.noise_leaf:  # each run's psi, in the clients' centres from the first reset on
+        init_args += (jnp.asarray(np.concatenate([np.full(c.config.seeds, c.config.env.obs_noise, np.float32)
+                                                  for c, _ in todo])),)
+    return Plan(group, todo, env, strategy, fed, chunk, init_args)
 
+
+def lower_plan(plan: Plan):
+    """Trace the group's chunk on abstract state (no memory is allocated for it)."""
+    abstract = jax.eval_shape(jax.vmap(plan.fed.init), *plan.init_args)
+    return plan.chunk.lower(abstract, 0)
+
+
+def timed_compile(lowered) -> tuple[Any, float]:
+    """(executable, seconds). XLA compiles outside the GIL, so a thread pool compiles groups in parallel."""
+    t0 = time.perf_counter()
+    return lowered.compile(), time.perf_counter() - t0
+
+
+def run_group(group: list[Cell], out_root: str | Path, *, force: bool = False, resume: bool = False,
+              checkpoint_every: int = 0, progress: bool = True, tensorboard: bool = False,
+              console: Console | None = None, on_chunk: Callable[[int], None] | None = None,
+              plan: Plan | None = None, compiled: Future | None = None) -> list[dict]:
+    """Run the cells of one group (see `group_cells`) batched; returns their summaries (finished cells'
+    existing summaries included). `on_chunk(rounds_done)` is called as each chunk's results arrive; a
+    KeyboardInterrupt raised there is handled as Ctrl-C is (tests use it to interrupt at a given round).
+    `plan`/`compiled`: the group's plan and a future of its `timed_compile`, when made ahead (run_cells)."""
+    console = console or Console()
+    if plan is None:
+        plan = plan_group(group, out_root, force=force, resume=resume, checkpoint_every=checkpoint_every,
+                          console=console)
+    if plan is None:
+        return [RunFolder(Path(out_root) / safe_name(c.name)).summary() for c in group]
+    todo, env, strategy, fed = plan.todo, plan.env, plan.strategy, plan.fed
+    config = todo[0][0].config
+    chunk_rounds = min(config.chunk_rounds, config.rounds)
     seeds = [c.config.seeds for c, _ in todo]
     offsets = np.cumsum([0] + seeds)
-    keys = jnp.concatenate([jax.random.split(jax.random.key(c.config.seed), c.config.seeds) for c, _ in todo])
-    if env.noise_leaf:  # each run's psi, in the clients' centres from the first reset on
-        psi = np.concatenate([np.full(s, c.config.env.obs_noise, np.float32) for (c, _), s in zip(todo, seeds)])
-        state = jax.jit(jax.vmap(fed.init))(keys, jnp.asarray(psi))
-    else:
-        state = jax.jit(jax.vmap(fed.init))(keys)
+    state = jax.jit(jax.vmap(fed.init))(*plan.init_args)
 
     cell_slice = lambda tree, j: jax.tree.map(lambda x: x[offsets[j]:offsets[j + 1]], tree)
     start = 0
@@ -221,8 +262,7 @@ def run_group(group: list[Cell], out_root: str | Path, *, force: bool = False, r
                   f"({names}), {config.rounds} rounds × {local_steps(config)} steps → {out_root}")
 
     t_start = time.perf_counter()
-    compiled = chunk.lower(state, start).compile()
-    compile_s = time.perf_counter() - t_start
+    compiled, compile_s = compiled.result() if compiled is not None else timed_compile(lower_plan(plan))
     steady_s, steady_rounds = 0.0, 0
     steps_per_round = local_steps(config) * config.clients * sum(seeds)
     columns = [TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total} rounds"),
@@ -325,21 +365,44 @@ def run_group(group: list[Cell], out_root: str | Path, *, force: bool = False, r
         std = f" ± {summary['final_return_std']:.2f}" if s > 1 else ""
         console.print(f"[bold]{c.name}[/] final return (mean of the last {summary['final_window']} rounds): "
                       f"{summary['final_return_mean']:.2f}{std}   wall {wall:.1f} s (compile {compile_s:.1f} s) → {f.path}")
-    done_names = {c.name for c, _ in todo}
-    return [f.summary() if c.name not in done_names else summaries[[x.name for x, _ in todo].index(c.name)]
-            for c, f in zip(group, folders)]
+    fresh = {c.name: summary for (c, _), summary in zip(todo, summaries)}
+    return [fresh.get(c.name) or RunFolder(Path(out_root) / safe_name(c.name)).summary() for c in group]
 
 
-def run_cells(cells: list[Cell], out_root: str | Path, **kw) -> tuple[list[dict], list[RunError]]:
-    """Every group in turn; a group that fails does not stop the others. Returns (summaries, errors)."""
+def run_cells(cells: list[Cell], out_root: str | Path, compile_workers: int | None = None,
+              **kw) -> tuple[list[dict], list[RunError]]:
+    """Every group in turn; a group that fails does not stop the others. Returns (summaries, errors).
+
+    All groups are traced first and compiled ahead in a thread pool (`compile_workers`, default: the CPU
+    count), so that a table of many programs compiles in parallel while the first groups already run."""
     summaries, errors = [], []
     console = kw.setdefault("console", Console())
+    planned = []
     for group in group_cells(cells):
         try:
-            summaries += run_group(group, out_root, **kw)
+            planned.append((group, plan_group(group, out_root, force=kw.get("force", False),
+                                              resume=kw.get("resume", False),
+                                              checkpoint_every=kw.get("checkpoint_every", 0), console=console)))
         except RunError as err:
             console.print(f"[red]error:[/] {err}")
             errors.append(err)
+    to_compile = [p for _, p in planned if p is not None]
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    workers = max(1, min(len(to_compile), compile_workers or cores))
+    pool = ThreadPoolExecutor(max_workers=workers)
+    try:
+        futures = {id(p): pool.submit(timed_compile, lower_plan(p)) for p in to_compile}  # traced here, in turn
+        for group, plan in planned:
+            if plan is None:  # every cell finished
+                summaries += [RunFolder(Path(out_root) / safe_name(c.name)).summary() for c in group]
+                continue
+            try:
+                summaries += run_group(group, out_root, plan=plan, compiled=futures[id(plan)], **kw)
+            except RunError as err:
+                console.print(f"[red]error:[/] {err}")
+                errors.append(err)
+    finally:  # on Ctrl-C, compiles not started are dropped (those under way still finish before exit)
+        pool.shutdown(wait=False, cancel_futures=True)
     return summaries, errors
 
 
