@@ -246,7 +246,8 @@ def run_group(group: list[Cell], out_root: str | Path, *, force: bool = False, r
     elif resume and any(f.started() for _, f in todo):
         console.print("[yellow]--resume: no checkpoint found; starting over[/]")
 
-    agent0, buffer0 = jax.tree.map(lambda x: x[0, 0], state.clients.agent), jax.tree.map(lambda x: x[0, 0], state.clients.buffer)
+    first = jax.tree.map(lambda x: x[0, 0], state.clients)  # run 0, client 0: sparsity and buffer size
+    agent0, buffer0 = first.agent, first.buffer
     per_round, last_row, logs, writers = [], [], [], []
     for (c, f), s in zip(todo, seeds):
         f.path.mkdir(parents=True, exist_ok=True)

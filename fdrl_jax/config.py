@@ -6,6 +6,7 @@ field and what is allowed. The CLI turns that into a one-line message and exit s
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -193,10 +194,21 @@ def _choice(value: str, name: str, allowed: tuple[str, ...]) -> None:
     _check(value in allowed, name, f"got {value!r}; allowed: {', '.join(allowed)}")
 
 
+def _check_finite(obj: Any, prefix: str = "") -> None:
+    """Every float field finite (inf and nan pass the range checks' comparisons or break the run)."""
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        if dataclasses.is_dataclass(value):
+            _check_finite(value, f"{prefix}{f.name}.")
+        elif isinstance(value, float):
+            _check(math.isfinite(value), prefix + f.name, f"got {value}; must be a finite number")
+
+
 def validate(config: Config) -> Config:
     """Check every field; return the config with the method label normalised."""
     import envs  # local: envs imports nothing from here
 
+    _check_finite(config)
     _check(envs.is_known_task(config.task), "task",
            f"unknown task {config.task!r}; allowed: {', '.join(sorted(envs.TASKS))}, or gym:<gymnasium id>")
     _, default_rounds, task_td3 = envs.task_defaults(config.task)

@@ -13,6 +13,8 @@ from fdrl_jax.config import Config, ConfigError, parse_method, validate
     [
         (["--task", "nope"], "task: unknown task 'nope'; allowed: ant, bipedalwalkerhardcore, cartpole, halfcheetah"),
         (["--env.obs-noise", "-1"], "env.obs_noise: got -1.0; must be >= 0"),
+        (["--env.obs-noise", "inf"], "env.obs_noise: got inf; must be a finite number"),
+        (["--td3.actor-lr", "nan"], "td3.actor_lr: got nan; must be a finite number"),
         (["--env.noise-mode", "multiplicative"], "env.noise_mode: got 'multiplicative'; allowed: additive, append"),
         (["--env.noise-features", "4"], "env.noise_features: got 4; only used with env.noise_mode append"),
         (["--env.physics", "mass"], "env.physics: got 'mass' for pendulum; allowed: auto, none, or a comma list of"),
