@@ -125,9 +125,11 @@ def write_report(folder: str | Path, out: str | Path | None = None, with_iqm: bo
                          if c in cells else "" for c in columns]
             lines.append("| " + " | ".join(text) + " |")
         seeds = sorted({r["seeds"] for r in members})
-        lines += ["", f"Final return: mean of the global model's return over the last "
-                  f"{members[0]['summary'].get('final_window', 10)} rounds; mean ± std over {'/'.join(map(str, seeds))} "
-                  "seeds.", ""]
+        windows = {r["cell"]["column"]: r["summary"].get("final_window", 10) for r in members}
+        window = (str(next(iter(windows.values()))) if len(set(windows.values())) == 1
+                  else " / ".join(f"{w} ({c})" for c, w in windows.items()))
+        lines += ["", f"Final return: mean of the global model's return over the last {window} rounds; "
+                  f"mean ± std over {'/'.join(map(str, seeds))} seeds.", ""]
         if plots:
             written += _curves(members, key, out)
     if unfinished:
