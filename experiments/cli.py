@@ -21,7 +21,7 @@ def _run_control(p: argparse.ArgumentParser, out_default: str | None) -> None:
     p.add_argument("--force", action="store_true", help="rerun finished cells and start unfinished ones over")
     p.add_argument("--resume", action="store_true", help="continue unfinished cells from their last checkpoint")
     p.add_argument("--checkpoint-every", type=_non_negative_int, default=0, metavar="ROUNDS",
-                   help="save the whole round state every ROUNDS rounds (0 = only on Ctrl-C when set; default 0)")
+                   help="save the whole round state every ROUNDS rounds (default 0: only on Ctrl-C)")
     p.add_argument("--tensorboard", action="store_true", help="also write TensorBoard event files (tensorboardX)")
 
 

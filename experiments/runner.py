@@ -320,13 +320,15 @@ def run_group(group: list[Cell], out_root: str | Path, *, force: bool = False, r
                 bar.update(task, completed=done, speed=speed, ret=f"{ret:.1f}")
                 if not progress:
                     console.print(f"round {done:4d}/{config.rounds}  return {ret:9.2f}  {speed}")
+                if interrupted and not checkpoints and not getattr(env.task, "host", False):
+                    checkpoints = [Checkpoints(f.checkpoint_path) for _, f in todo]  # Ctrl-C always saves
                 if checkpoints and (interrupted or done - last_saved >= checkpoint_every or done == config.rounds):
                     save(done)
                     last_saved = done
                 if interrupted:
                     raise Interrupted(f"interrupted after round {done}; checkpoint saved, continue with --resume"
-                                      if checkpoints else f"interrupted after round {done}; rounds so far are in "
-                                      "metrics.jsonl (no checkpoint: --checkpoint-every)")
+                                      if checkpoints else f"interrupted after round {done}; the rounds so far are "
+                                      f"in metrics.jsonl ({config.task} runs on the host: no checkpoint)")
     finally:
         for log in logs:
             log.close()

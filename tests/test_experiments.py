@@ -74,7 +74,7 @@ def test_resumed_run_equals_the_uninterrupted_one_exactly(tmp_path):
             raise KeyboardInterrupt
 
     with pytest.raises(Interrupted, match=f"after round {stop}; checkpoint saved"):
-        run_group([Cell("a", config)], tmp_path / "cut", progress=False, checkpoint_every=100, on_chunk=interrupt)
+        run_group([Cell("a", config)], tmp_path / "cut", progress=False, on_chunk=interrupt)  # Ctrl-C saves anyway
     assert len(_rows(tmp_path / "cut" / "a")) == stop * config.seeds
     assert not (tmp_path / "cut" / "a" / "summary.json").exists()
     with pytest.raises(RunError, match="holds an unfinished run; pass --resume"):
