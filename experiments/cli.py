@@ -28,7 +28,7 @@ def _run_control(p: argparse.ArgumentParser, out_default: str | None) -> None:
 def _parser() -> OneLineParser:
     parser = OneLineParser(prog="fdrl", description="Federated deep RL with self-regulating training.")
     sub = parser.add_subparsers(dest="command", parser_class=OneLineParser,
-                                metavar="{run,table,grid,report,bench-envs}")
+                                metavar="{run,table,grid,report,bench,bench-envs}")
     run = sub.add_parser(
         "run",
         help="train one configuration; defaults: Ours+QAvg on Pendulum, 5 clients",
@@ -57,6 +57,19 @@ def _parser() -> OneLineParser:
     report.add_argument("--out", default=None, help="where to write (default: the folder itself)")
     report.add_argument("--iqm", action="store_true", help="add the IQM over seeds with 95%% bootstrap intervals")
     report.add_argument("--no-plots", action="store_true")
+    learner = sub.add_parser("bench", help="client-updates/s, compile time and memory of the learner",
+                             description="Times the clients' local phase (env step + full update, incl. AM and "
+                             "masks) for each client count and number of batched seeds; see experiments/bench.py.")
+    learner.add_argument("--task", default="pendulum")
+    learner.add_argument("--method", default="Ours+QAvg")
+    learner.add_argument("--clients", type=_positive_ints, default="5,50,500", help="comma list (default: 5,50,500)")
+    learner.add_argument("--seeds", type=_positive_ints, default="1", help="comma list of batched seeds (default: 1)")
+    learner.add_argument("--steps", type=_positive_ints, default="100", help="local steps per timed call")
+    learner.add_argument("--repeats", type=_positive_ints, default="5", help="timed calls (default: 5)")
+    learner.add_argument("--hidden", type=_positive_ints, default="256", help="network width (default: 256)")
+    learner.add_argument("--batch-size", type=_positive_ints, default="256", help="minibatch (default: 256)")
+    learner.add_argument("--plain", action="store_true", help="also time plain TD3 (no ST, no AM), side by side")
+    learner.add_argument("--out", default=None, help="JSON file for the rows")
     bench = sub.add_parser(
         "bench-envs",
         help="environment steps per second and compile time per task and batch size",
@@ -123,6 +136,25 @@ def main(argv: list[str] | None = None) -> int:
             main_bench(args["tasks"], args["batches"], args["steps"][0], args["repeats"][0], args["out"], args["backend"])
         except TaskUnavailable as err:
             sys.stderr.write(f"fdrl bench-envs: error: {err}\n")
+            return 2
+        return 0
+    if command == "bench":
+        from fdrl_jax.config import TD3Config
+
+        try:
+            config = validate(Config(task=args["task"], method=args["method"],
+                                     td3=TD3Config(hidden=args["hidden"][0], batch_size=args["batch_size"][0])))
+        except ConfigError as err:
+            sys.stderr.write(f"fdrl bench: error: {err}\n")
+            return 2
+        from envs import TaskUnavailable
+        from experiments.bench import main_bench
+
+        try:
+            main_bench(config, args["clients"], args["seeds"], args["steps"][0], args["repeats"][0], args["plain"],
+                       args["out"])
+        except TaskUnavailable as err:
+            sys.stderr.write(f"fdrl bench: error: {err}\n")
             return 2
         return 0
     if command == "report":

@@ -138,3 +138,16 @@ def test_grid_batches_noise_levels_skips_finished_cells_and_reports(tmp_path, ca
     assert capsys.readouterr().out.count("skip ") == 4
     assert (out / cells[0].name / "summary.json").read_text() == before
     assert main(["report", str(tmp_path / "nothing")]) == 2
+
+
+def test_bench_counts_updates_and_bytes_per_client(capsys):
+    from experiments.bench import bench_updates
+
+    config = small_config(method="Ours+QAvg", td3=TD3Config(hidden=8, batch_size=4, warmup_steps=3))
+    row = bench_updates(config, clients=3, seeds=2, steps=6, repeats=2)
+    assert row["finite"] and row["client_updates_per_s"] == pytest.approx(3 * 2 * 6 / row["median_s"])
+    # buffer: capacity = steps (one round) x (obs 3 + act 1 + reward + next obs 3 + terminated) float32
+    assert row["bytes_per_client"]["buffer"] == 6 * (3 + 1 + 1 + 3 + 1) * 4
+    assert row["label"] == "Ours+QAvg" and row["bytes_per_client"]["optimizer"] > row["bytes_per_client"]["params"] / 2
+    assert main(["bench", "--method", "nope"]) == 2
+    assert "method: unknown method 'nope'" in capsys.readouterr().err
