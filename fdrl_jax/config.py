@@ -77,6 +77,13 @@ class EnvConfig:
 
 
 @dataclass(frozen=True)
+class QAvgConfig:
+    """QAvg's options (baselines.md)."""
+
+    reset_buffers: bool = False  # empty every client's replay buffer after each round, as Jin et al.'s code does
+
+
+@dataclass(frozen=True)
 class FedKLConfig:
     """FedKL's penalties (baselines.md). Deterministic actor read as N(mu, (policy_std * max_action)^2)."""
 
@@ -138,6 +145,7 @@ class Config:
     sparse: SparseConfig = field(default_factory=SparseConfig)
     aux: AuxConfig = field(default_factory=AuxConfig)
     env: EnvConfig = field(default_factory=EnvConfig)
+    qavg: QAvgConfig = field(default_factory=QAvgConfig)
     fedkl: FedKLConfig = field(default_factory=FedKLConfig)
     frd: FRDConfig = field(default_factory=FRDConfig)
     afedpg: AFedPGConfig = field(default_factory=AFedPGConfig)

@@ -1,4 +1,6 @@
 """The federated baselines: aggregations on hand-made inputs, client terms by hand, and end-to-end runs."""
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -168,3 +170,15 @@ def test_every_variant_runs_on_pendulum_and_layer_budgets_stay_exact_every_round
         first = sparse.layer_counts(jax.tree.map(lambda x: x[0, 0], nets(state)))
         hidden = first["actor"]["SparseMLP_0"]["SparseDense_1"]["kernel"]
         assert int(hidden) == sparse.er_count(8, 8, sparse.er_xi(0.5, 8))  # 50% of the 8x8 hidden layer
+
+
+@pytest.mark.parametrize("reset", [False, True])
+def test_qavg_keeps_or_empties_the_replay_buffers_after_a_round(reset):
+    config = small_config(method="QAvg", local_steps=6, td3=TD3Config(hidden=8, batch_size=4, warmup_steps=3))
+    config = config.replace(qavg=dataclasses.replace(config.qavg, reset_buffers=reset))
+    env = make_env(config)
+    strategy = make_strategy(config, env)
+    assert strategy.doc["replay"] == ("emptied after every round [code]" if reset else "kept across rounds [ours]")
+    fed = make_federation(config, env, strategy)
+    state, _ = jax.jit(fed.round)(jax.jit(fed.init)(jax.random.key(0)), 0)
+    np.testing.assert_array_equal(state.clients.buffer.size, 0 if reset else 6)

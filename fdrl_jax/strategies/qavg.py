@@ -3,19 +3,27 @@
 Every round the clients upload actor and both critics; the server averages them with uniform weights
 1/K [code]; clients restart from the average and reset their targets to the averaged online networks
 [code]. No server state beyond the last global model, no client loss term. Replay buffers and Adam
-states are kept across rounds [ours; Jin's code rebuilt the buffers]. The auxiliary model stays local.
+states are kept across rounds [ours]; `reset_buffers` empties the buffers after every round instead, as
+Jin's code rebuilt them [code]. The auxiliary model stays local.
 """
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 
 from fdrl_jax.strategies.base import (Strategy, adopt_global, average_network, broadcast_global_actor, record_global,
                                       uniform_weights)
 
 
-def make_qavg(average: str = "mean") -> Strategy:
+def make_qavg(average: str = "mean", reset_buffers: bool = False) -> Strategy:
     def upload(client, server=None):
         return {"actor": client.agent.actor.variables, "critic": client.agent.critic.variables}
+
+    def emptied(client):
+        if not reset_buffers:
+            return client
+        zero = jnp.zeros((), jnp.int32)
+        return client.replace(buffer=client.buffer.replace(ptr=zero, size=zero))
 
     def init_server(clients):
         first = jax.tree.map(lambda x: x[0], jax.vmap(upload)(clients))
@@ -30,14 +38,14 @@ def make_qavg(average: str = "mean") -> Strategy:
         init_server=init_server,
         upload=upload,
         aggregate=aggregate,
-        download=lambda client, global_payload, server: adopt_global(client, global_payload, reset_targets=True),
+        download=lambda client, global_payload, server: emptied(adopt_global(client, global_payload, True)),
         eval_actor=broadcast_global_actor,
         commit=record_global,
         weights=uniform_weights,
         doc={
             "weights": "uniform 1/K [code]",
             "targets": "reset to the averaged online networks [code]",
-            "replay": "kept across rounds [ours]",
+            "replay": "emptied after every round [code]" if reset_buffers else "kept across rounds [ours]",
             "adam": "local Adam states kept across rounds [ours]",
             "aux_model": "local, never uploaded [ours]",
             "average": average,
