@@ -20,7 +20,7 @@ class OneLineParser(argparse.ArgumentParser):
         raise SystemExit(2)
 
 
-def _base_type(tp: Any) -> tuple[type, bool]:
+def base_type(tp: Any) -> tuple[type, bool]:
     """(the scalar type, whether None is allowed)."""
     if isinstance(tp, types.UnionType) or typing.get_origin(tp) is typing.Union:
         args = [a for a in typing.get_args(tp) if a is not type(None)]
@@ -50,7 +50,7 @@ def add_dataclass_flags(parser: argparse.ArgumentParser, cls: type, prefix: str 
             add_dataclass_flags(parser, tp, dest + ".")
             continue
         names = {f"--{dest}", f"--{dest.replace('_', '-')}"}
-        base, optional = _base_type(tp)
+        base, optional = base_type(tp)
         if base is bool:
             neg = {f"--{prefix}no-{f.name.replace('_', '-')}", f"--{prefix}no_{f.name}"}
             parser.add_argument(*sorted(names), dest=dest, action="store_true", default=argparse.SUPPRESS)

@@ -22,13 +22,11 @@ import jax
 import jax.numpy as jnp
 
 import envs
+from fdrl_jax.communication import tree_bytes
 from fdrl_jax.config import Config, validate
+from fdrl_jax.replay import replay_bytes
 from fdrl_jax.round import make_federation
 from fdrl_jax.strategies import make_strategy
-
-
-def tree_bytes(tree) -> int:
-    return sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(tree) if hasattr(x, "dtype"))
 
 
 def client_bytes(client) -> dict[str, int]:
@@ -36,7 +34,7 @@ def client_bytes(client) -> dict[str, int]:
     agent = client.agent
     nets = [n for n in (agent.actor, agent.critic, agent.aux) if n is not None]
     return {
-        "buffer": tree_bytes(client.buffer.data),
+        "buffer": replay_bytes(client.buffer),
         "params": sum(tree_bytes(n.variables) for n in nets) + tree_bytes((agent.actor_target, agent.critic_target)),
         "optimizer": sum(tree_bytes(n.opt_state) for n in nets),
     }

@@ -19,11 +19,11 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import tomllib
-import types
 import typing
 from pathlib import Path
 from typing import Any
 
+from experiments.args import base_type
 from experiments.runner import Cell, CellSpec
 from fdrl_jax.config import Config, ConfigError, validate
 
@@ -34,9 +34,7 @@ def _field_types(cls: type) -> dict[str, Any]:
 
 
 def _coerce(value: Any, tp: Any, name: str) -> Any:
-    args = typing.get_args(tp)
-    optional = (typing.get_origin(tp) in (typing.Union, types.UnionType)) and type(None) in args
-    base = next(a for a in args if a is not type(None)) if optional else tp
+    base, optional = base_type(tp)
     if value is None and optional:
         return None
     if base is bool:

@@ -13,7 +13,8 @@ from flax import traverse_util
 from fdrl_jax.strategies.base import is_network
 
 
-def _dense_bytes(tree) -> int:
+def tree_bytes(tree) -> int:
+    """Bytes of every array leaf of `tree` at its dtype."""
     return sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(tree))
 
 
@@ -22,8 +23,8 @@ def payload_bytes(payload: dict) -> tuple[jax.Array, jax.Array]:
     dense, sparse = 0, jnp.zeros((), jnp.float32)
     for entry in payload.values():
         if not is_network(entry):
-            dense += _dense_bytes(entry)
-            sparse = sparse + _dense_bytes(entry)
+            dense += tree_bytes(entry)
+            sparse = sparse + tree_bytes(entry)
             continue
         params = traverse_util.flatten_dict(entry["params"])
         masks = traverse_util.flatten_dict(entry["masks"])
