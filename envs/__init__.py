@@ -10,7 +10,7 @@ from envs.base import Task, TaskUnavailable
 from envs.cartpole import CARTPOLE
 from envs.dynamic import NOISE_MODES, DynamicEnv, EpisodeState, StepResult
 from envs.host import BIPEDALWALKERHARDCORE, LUNARLANDER, HostTask, gymnasium_task
-from envs.mujoco import BACKENDS, MUJOCO_TASKS, make_mujoco_task
+from envs.mujoco import BACKENDS, MUJOCO_TASKS, SOLVERS, make_mujoco_task
 from envs.pendulum import PENDULUM
 
 CLASSIC_TASKS = ("cartpole", "pendulum")
@@ -33,15 +33,15 @@ def task_defaults(name: str) -> tuple[int, int, dict]:
     return t.default_local_steps, t.default_rounds, dict(t.td3_defaults)
 
 
-def make_task(name: str, backend: str = "mjx") -> Task:
+def make_task(name: str, backend: str = "mjx", solver: str = "brax") -> Task:
     """The task called `name`: one of TASKS, or `gym:<gymnasium id>`. `backend` picks Brax's physics
-    pipeline for the MuJoCo tasks."""
+    pipeline for the MuJoCo tasks, `solver` MJX's constraint-solver settings (envs.mujoco.SOLVERS)."""
     if name.startswith(GYM_PREFIX):
         return gymnasium_task(name[len(GYM_PREFIX):])
     if name not in TASKS:
         raise ValueError(f"task: unknown task {name!r}; allowed: {', '.join(sorted(TASKS))} or gym:<id>")
-    if name in MUJOCO_TASKS and backend != "mjx":
-        return make_mujoco_task(name, backend)
+    if name in MUJOCO_TASKS and (backend, solver) != ("mjx", "brax"):
+        return make_mujoco_task(name, backend, solver)
     return TASKS[name]
 
 
@@ -49,7 +49,7 @@ def make_env(name: str, env_config) -> DynamicEnv:
     """The client environment of a run: the task with the config's heterogeneity, fluctuation and
     observation noise (`env_config`: `fdrl_jax.config.EnvConfig`). Builds the simulator now, so a
     missing one raises TaskUnavailable before anything is traced."""
-    task = make_task(name, env_config.backend)
+    task = make_task(name, env_config.backend, env_config.solver)
     physics = env_config.physics
     varied = None if physics == "auto" else () if physics == "none" else tuple(p.strip() for p in physics.split(","))
     env = DynamicEnv(task, env_config.spread, env_config.fluctuation, env_config.obs_noise,
@@ -59,5 +59,5 @@ def make_env(name: str, env_config) -> DynamicEnv:
 
 
 __all__ = ["Task", "TaskUnavailable", "HostTask", "DynamicEnv", "EpisodeState", "StepResult", "TASKS",
-           "CLASSIC_TASKS", "HOST_TASKS", "MUJOCO_TASKS", "NOISE_MODES", "BACKENDS", "make_task", "make_env",
+           "CLASSIC_TASKS", "HOST_TASKS", "MUJOCO_TASKS", "NOISE_MODES", "BACKENDS", "SOLVERS", "make_task", "make_env",
            "is_known_task", "task_defaults"]

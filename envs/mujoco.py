@@ -20,6 +20,12 @@ import jax
 from envs.base import Task, TaskUnavailable
 
 BACKENDS = ("mjx", "generalized", "positional", "spring")
+# "brax": each task's own solver settings, as Brax ships them. "fast": Newton with 1 iteration and 4
+# line-search iterations on every task, the settings Brax itself uses for ant and humanoid on MJX. The
+# planar tasks' MJCF defaults (4 iterations, up to 50 line-search steps) run as device-side while loops
+# that wait for the slowest client: 5-10x slower per step (BENCHMARKS.md). "fast" changes the contact
+# forces: joint angles stay close, velocities do not (tests/test_mujoco.py). Opt-in, not the paper's.
+SOLVERS = ("brax", "fast")
 # name -> (Brax name, observation size, action size), as Brax's defaults give them (checked by a test)
 SPECS = {
     "halfcheetah": ("halfcheetah", 17, 6),
@@ -33,8 +39,8 @@ MUJOCO_TD3 = {"warmup_steps": 10_000}  # TD3's start steps on MuJoCo (Fujimoto e
 
 
 @functools.cache
-def brax_env(name: str, backend: str = "mjx"):
-    """The Brax environment (cached: one per task and backend)."""
+def brax_env(name: str, backend: str = "mjx", solver: str = "brax"):
+    """The Brax environment (cached: one per task, backend and solver)."""
     if backend not in BACKENDS:
         raise ValueError(f"env.backend: got {backend!r}; allowed: {', '.join(BACKENDS)}")
     try:
@@ -42,8 +48,17 @@ def brax_env(name: str, backend: str = "mjx"):
     except ImportError as e:  # pragma: no cover - brax is a dependency
         raise TaskUnavailable(name, "needs Brax and MuJoCo MJX: pip install brax mujoco-mjx") from e
     # built concretely even when first asked for inside a trace: it is cached and outlives that trace
+    if solver not in SOLVERS:
+        raise ValueError(f"env.solver: got {solver!r}; allowed: {', '.join(SOLVERS)}")
     with jax.ensure_compile_time_eval():
-        return envs.get_environment(SPECS[name][0], backend=backend)
+        env = envs.get_environment(SPECS[name][0], backend=backend)
+        if solver == "fast" and backend == "mjx":
+            import mujoco
+
+            env.sys = env.sys.tree_replace({
+                "opt.solver": mujoco.mjtSolver.mjSOL_NEWTON, "opt.iterations": 1, "opt.ls_iterations": 4,
+            })
+        return env
 
 
 def scaled_system(sys, params):
@@ -67,14 +82,14 @@ def _with_system(env, sys):
         env.sys = old
 
 
-def make_mujoco_task(name: str, backend: str = "mjx") -> Task:
+def make_mujoco_task(name: str, backend: str = "mjx", solver: str = "brax") -> Task:
     _, obs_dim, act_dim = SPECS[name]
 
     # Inner jits: JAX traces MJX once per input shape and reuses the jaxpr at every call site (the
     # round calls reset and step in several places), which halves the time spent tracing.
     @jax.jit
     def reset(key, params):
-        env = brax_env(name, backend)
+        env = brax_env(name, backend, solver)
         with _with_system(env, scaled_system(env.sys, params)) as e:
             return e.reset(key)
 
@@ -84,14 +99,14 @@ def make_mujoco_task(name: str, backend: str = "mjx") -> Task:
 
     @jax.jit
     def step(state, action, params):
-        env = brax_env(name, backend)
+        env = brax_env(name, backend, solver)
         with _with_system(env, scaled_system(env.sys, params)) as e:
             new = e.step(state, action)
         # Brax's wrappers keep the episode's bookkeeping in `info`; the bare env's `done` is termination.
         return new, new.reward, new.done > 0
 
     return Task(
-        name=name if backend == "mjx" else f"{name}-{backend}",
+        name=name + ("" if backend == "mjx" else f"-{backend}") + ("" if solver == "brax" else f"-{solver}"),
         obs_dim=obs_dim,
         act_dim=act_dim,
         max_action=1.0,
@@ -104,7 +119,7 @@ def make_mujoco_task(name: str, backend: str = "mjx") -> Task:
         default_local_steps=10_000,  # the paper: communication every 10,000 steps, 100 rounds
         default_rounds=100,
         td3_defaults=MUJOCO_TD3,
-        prepare=lambda: brax_env(name, backend),
+        prepare=lambda: brax_env(name, backend, solver),
     )
 
 

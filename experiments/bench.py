@@ -27,6 +27,7 @@ from fdrl_jax.config import Config, validate
 from fdrl_jax.replay import replay_bytes
 from fdrl_jax.round import make_federation
 from fdrl_jax.strategies import make_strategy
+from experiments.roofline import roofline, update_cost
 
 
 def client_bytes(client) -> dict[str, int]:
@@ -78,17 +79,50 @@ def bench_updates(config: Config, clients: int, seeds: int = 1, steps: int = 100
     }
 
 
+def _with_model(row: dict, config: Config) -> dict:
+    """The row with the FLOP/byte model of one client update and its place under the card's roofline."""
+    cost = update_cost(config, envs.make_env(config.task, config.env))
+    row = {**row, "flops_per_update": cost["flops"], "bytes_per_update": cost["bytes"],
+           "model_pieces": cost["pieces"]}
+    bound = roofline(cost, row["device"])
+    if bound is not None:
+        row["roofline"] = bound
+        row["roofline_fraction"] = row["client_updates_per_s"] / bound["bound_updates_per_s"]
+    return row
+
+
 def main_bench(config: Config, clients: list[int], seeds: list[int], steps: int, repeats: int, plain: bool,
-               out: str | None) -> list[dict]:
+               out: str | None, peer: int = 0, peer_steps: int = 1000) -> list[dict]:
+    """Every (K, seeds) of `config`, plain TD3 beside it (`plain`), and stable-baselines3's TD3 with `peer`
+    agents timed one after another (0: no peer). Rows go to `out` as they come; a table is printed last."""
     from rich.console import Console
 
-    console = Console()
+    console = Console(width=160)
     labels = [config] + ([config.replace(st=False, am=False)] if plain else [])
-    rows = []
+    rows: list[dict] = []
+    peer_row = None
+    if peer:
+        from experiments.bench_sb3 import bench_sb3
+
+        peer_row = bench_sb3(config.task, agents=peer, steps=peer_steps, hidden=config.td3.hidden,
+                             batch_size=config.td3.batch_size)
+        console.print(f"{'SB3 TD3':>12} {config.task} {peer} agents one after another: "
+                      f"{peer_row['client_updates_per_s']:,.0f} updates/s on {peer_row['device']} "
+                      f"(torch {peer_row['torch']}); K sequential agents run at this rate for every K")
+        rows.append(peer_row)
+    models: dict = {}
     for k in clients:
         for s in seeds:
             for c in labels:
                 row = bench_updates(c, k, s, steps, repeats)
+                if c.label not in models:
+                    models[c.label] = _with_model(row, c)
+                row = {**row, **{f: models[c.label][f] for f in ("flops_per_update", "bytes_per_update")}}
+                if "roofline" in models[c.label]:
+                    row["roofline"] = models[c.label]["roofline"]
+                    row["roofline_fraction"] = row["client_updates_per_s"] / row["roofline"]["bound_updates_per_s"]
+                if peer_row is not None:
+                    row["x_sb3"] = row["client_updates_per_s"] / peer_row["client_updates_per_s"]
                 rows.append(row)
                 mem = row["bytes_per_client"]
                 console.print(f"{row['label']:>12} {row['task']} K={k:<5d} seeds={s:<3d} "
@@ -99,6 +133,28 @@ def main_bench(config: Config, clients: list[int], seeds: list[int], steps: int,
                     Path(out).write_text(json.dumps(rows, indent=2))
             if plain:
                 full, base = rows[-2], rows[-1]
-                console.print(f"   ST + AM cost: {base['client_updates_per_s'] / full['client_updates_per_s']:.2f}x "
-                              "plain TD3's time per update")
+                full["x_plain_time"] = base["client_updates_per_s"] / full["client_updates_per_s"]
+                console.print(f"   ST + AM cost: {full['x_plain_time']:.2f}x plain TD3's time per update")
+    if out:
+        Path(out).write_text(json.dumps(rows, indent=2))
+    console.print(summary_table(rows))
     return rows
+
+
+def summary_table(rows: list[dict]):
+    from rich.table import Table
+
+    learner = [r for r in rows if "clients" in r]
+    device = learner[0]["device"] if learner else ""
+    table = Table(title=f"client-updates/s on {device} (jax {jax.__version__})")
+    for col in ("method", "task", "K", "seeds", "updates/s", "spread", "x plain time", "x SB3", "GFLOP/update",
+                "MB/update", "% roofline", "compile s"):
+        table.add_column(col, justify="right")
+    for r in learner:
+        fraction = r.get("roofline_fraction")
+        table.add_row(r["label"], r["task"], str(r["clients"]), str(r["seeds"]), f"{r['client_updates_per_s']:,.0f}",
+                      f"{r['spread']:.1%}", f"{r['x_plain_time']:.2f}" if "x_plain_time" in r else "",
+                      f"{r['x_sb3']:.0f}" if "x_sb3" in r else "", f"{r['flops_per_update'] / 1e9:.3f}",
+                      f"{r['bytes_per_update'] / 1e6:.1f}", f"{100 * fraction:.1f}" if fraction is not None else "",
+                      f"{r['compile_s']:.1f}")
+    return table

@@ -53,7 +53,7 @@ def bench_env(task: str, batch: int, steps: int, repeats: int = 5, env_config: E
         times.append(time.perf_counter() - t0)
     median = statistics.median(times)
     return {
-        "task": task,
+        "task": task, "solver": (env_config or EnvConfig()).solver,
         "batch": batch,
         "steps": steps,
         "compile_s": compile_s,
@@ -66,7 +66,7 @@ def bench_env(task: str, batch: int, steps: int, repeats: int = 5, env_config: E
 
 
 def main_bench(tasks: list[str], batches: list[int], steps: int, repeats: int, out: str | None,
-               backend: str = "mjx") -> list[dict]:
+               backend: str = "mjx", solver: str = "brax") -> list[dict]:
     from rich.console import Console
     from rich.table import Table
 
@@ -75,7 +75,7 @@ def main_bench(tasks: list[str], batches: list[int], steps: int, repeats: int, o
     for task in tasks:
         for batch in batches:
             n = steps if task in envs.MUJOCO_TASKS else steps * 10  # classic steps are ~1000x cheaper
-            row = bench_env(task, batch, n, repeats, EnvConfig(backend=backend))
+            row = bench_env(task, batch, n, repeats, EnvConfig(backend=backend, solver=solver))
             rows.append(row)
             console.print(f"{task:>22} batch {batch:5d}: {row['env_steps_per_s']:12.0f} steps/s  "
                           f"({row['step_ms']:.3f} ms/step, spread {row['spread']:.1%})  compile {row['compile_s']:.1f} s")

@@ -69,6 +69,11 @@ def _parser() -> OneLineParser:
     learner.add_argument("--hidden", type=_positive_ints, default="256", help="network width (default: 256)")
     learner.add_argument("--batch-size", type=_positive_ints, default="256", help="minibatch (default: 256)")
     learner.add_argument("--plain", action="store_true", help="also time plain TD3 (no ST, no AM), side by side")
+    learner.add_argument("--solver", choices=["brax", "fast"], default="brax",
+                         help="MJX solver settings of the MuJoCo tasks (envs/mujoco.py: SOLVERS; default: brax)")
+    learner.add_argument("--peer", type=int, default=0, metavar="N",
+                         help="also time stable-baselines3's TD3, N agents one after another (the bench extra)")
+    learner.add_argument("--peer-steps", type=_positive_ints, default="1000", help="timed steps per SB3 agent")
     learner.add_argument("--out", default=None, help="JSON file for the rows")
     bench = sub.add_parser(
         "bench-envs",
@@ -83,6 +88,8 @@ def _parser() -> OneLineParser:
                        help="steps per timed call for MuJoCo; 10x for the classic tasks (default: 100)")
     bench.add_argument("--repeats", type=_positive_ints, default="5", help="timed calls (default: 5)")
     bench.add_argument("--backend", choices=["mjx", "generalized", "positional", "spring"], default="mjx")
+    bench.add_argument("--solver", choices=["brax", "fast"], default="brax",
+                       help="MJX solver settings (envs/mujoco.py: SOLVERS; default: brax)")
     bench.add_argument("--out", default=None, help="JSON file for the rows")
     return parser
 
@@ -133,27 +140,29 @@ def main(argv: list[str] | None = None) -> int:
         from experiments.bench_envs import main_bench
 
         try:
-            main_bench(args["tasks"], args["batches"], args["steps"][0], args["repeats"][0], args["out"], args["backend"])
+            main_bench(args["tasks"], args["batches"], args["steps"][0], args["repeats"][0], args["out"], args["backend"],
+                       args["solver"])
         except TaskUnavailable as err:
             sys.stderr.write(f"fdrl bench-envs: error: {err}\n")
             return 2
         return 0
     if command == "bench":
-        from fdrl_jax.config import TD3Config
+        from fdrl_jax.config import EnvConfig, TD3Config
 
         try:
-            config = validate(Config(task=args["task"], method=args["method"],
+            config = validate(Config(task=args["task"], method=args["method"], env=EnvConfig(solver=args["solver"]),
                                      td3=TD3Config(hidden=args["hidden"][0], batch_size=args["batch_size"][0])))
         except ConfigError as err:
             sys.stderr.write(f"fdrl bench: error: {err}\n")
             return 2
         from envs import TaskUnavailable
         from experiments.bench import main_bench
+        from experiments.bench_sb3 import PeerUnavailable
 
         try:
             main_bench(config, args["clients"], args["seeds"], args["steps"][0], args["repeats"][0], args["plain"],
-                       args["out"])
-        except TaskUnavailable as err:
+                       args["out"], args["peer"], args["peer_steps"][0])
+        except (TaskUnavailable, PeerUnavailable) as err:
             sys.stderr.write(f"fdrl bench: error: {err}\n")
             return 2
         return 0

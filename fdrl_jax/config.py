@@ -73,6 +73,7 @@ class EnvConfig:
     noise_mode: str = "additive"  # additive | append (psi * N(0, I_m) as m extra features)
     noise_features: int = 0  # m, for noise_mode append
     backend: str = "mjx"  # Brax pipeline of the MuJoCo tasks: mjx | generalized | positional | spring
+    solver: str = "brax"  # MJX solver settings: brax (each task's own) | fast (Newton, 1 iteration, 4 line search)
     eval_episodes: int = 1  # per client per round, deterministic global actor
 
 
@@ -276,6 +277,7 @@ def validate(config: Config) -> Config:
     _check(e.noise_mode == "append" or e.noise_features == 0, "env.noise_features",
            f"got {e.noise_features}; only used with env.noise_mode append")
     _choice(e.backend, "env.backend", envs.BACKENDS)
+    _choice(e.solver, "env.solver", envs.SOLVERS)
     k = config.fedkl
     for name in ("policy_std", "kl_target", "global_target", "beta", "sigma"):
         _check(getattr(k, name) > 0, f"fedkl.{name}", f"got {getattr(k, name)}; must be > 0")

@@ -77,10 +77,31 @@ def reset_moments(opt_state: Any, params: Tree, keep: Tree) -> Any:
     return jax.tree.map(fix, opt_state, is_leaf=is_moment)
 
 
-def _rank(scores: jax.Array) -> jax.Array:
-    """Rank of each entry of a 1-D array in ascending order; ties go to the lower index."""
-    order = jnp.argsort(scores, stable=True)
-    return jnp.zeros_like(order).at[order].set(jnp.arange(scores.size, dtype=order.dtype))
+def _order_key(x: jax.Array) -> jax.Array:
+    """float32 -> uint32 with the same order (-0.0 taken as 0.0, so that equal values get equal keys)."""
+    bits = jax.lax.bitcast_convert_type(jnp.where(x == 0, 0.0, x).astype(jnp.float32), jnp.uint32)
+    negative = (bits >> 31).astype(bool)
+    return jnp.where(negative, ~bits, bits | jnp.uint32(1 << 31))
+
+
+def smallest_k(scores: jax.Array, k: jax.Array) -> jax.Array:
+    """Boolean mask of the k smallest entries of a 1-D array; ties go to the lower index (the order of a
+    stable argsort). k is traced.
+
+    A radix select rather than a sort: the k-th smallest key is found bit by bit, 32 counting passes over
+    the array, then one cumsum orders the ties. Sorting 65K weights took ~10x longer on CPU, and on GPUs
+    a sort is a long chain of passes too; this runs at every aggregation of ST and every drop/grow."""
+    key = _order_key(scores)
+
+    def bit(i, kth):  # invariant: fewer than k keys lie below kth; the answer is in [kth, kth + 2 step)
+        step = jnp.uint32(1) << (31 - i).astype(jnp.uint32)
+        return jnp.where(jnp.sum(key <= kth + (step - 1)) < k, kth + step, kth)
+
+    kth = jax.lax.fori_loop(0, 32, bit, jnp.uint32(0))
+    below = key < kth
+    ties = key == kth
+    tie_rank = jnp.cumsum(ties) - 1
+    return (k > 0) & (below | (ties & (tie_rank < k - jnp.sum(below))))
 
 
 # --- drop / grow --------------------------------------------------------------------------------------
@@ -96,10 +117,8 @@ def drop_grow_layer(key: jax.Array, kernel: jax.Array, mask: jax.Array, fraction
     def one(k, w, m):
         active = m.sum()
         n = jnp.minimum(jnp.round(fraction * active).astype(active.dtype), m.size - active)
-        drop_rank = _rank(jnp.where(m, jnp.abs(w), jnp.inf))
-        dropped = m & (drop_rank < n)
-        grow_rank = _rank(jnp.where(m, jnp.inf, jax.random.uniform(k, w.shape)))
-        grown = ~m & (grow_rank < n)
+        dropped = m & smallest_k(jnp.where(m, jnp.abs(w), jnp.inf), n)
+        grown = ~m & smallest_k(jnp.where(m, jnp.inf, jax.random.uniform(k, w.shape)), n)
         new_mask = (m & ~dropped) | grown
         return jnp.where(new_mask & ~grown, w, 0.0), new_mask, dropped | grown
 
@@ -135,7 +154,7 @@ def prune_layer(kernel: jax.Array, k: jax.Array) -> tuple[jax.Array, jax.Array]:
     k = jnp.broadcast_to(jnp.asarray(k), kernel.shape[:-2]).reshape(-1)
 
     def one(w, kk):
-        keep = _rank(-jnp.abs(w)) < kk
+        keep = smallest_k(-jnp.abs(w), kk)
         return jnp.where(keep, w, 0.0), keep
 
     flat = kernel.reshape((k.size, -1))
@@ -158,7 +177,7 @@ def prune(params: Tree, masks: Tree, budgets: Tree, mode: str = "layer") -> tupl
         sizes = [fp[p].size for p in paths]
         flat = jnp.concatenate([fp[p].reshape(-1) for p in paths])
         total = sum(jnp.sum(fb[p]) for p in paths)
-        keep = _rank(-jnp.abs(flat)) < total
+        keep = smallest_k(-jnp.abs(flat), total)
         offset = 0
         for path, size in zip(paths, sizes):
             kp = keep[offset : offset + size].reshape(fp[path].shape)

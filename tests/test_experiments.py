@@ -2,6 +2,7 @@
 import json
 import textwrap
 
+import envs
 import numpy as np
 import pytest
 
@@ -151,3 +152,38 @@ def test_bench_counts_updates_and_bytes_per_client(capsys):
     assert row["label"] == "Ours+QAvg" and row["bytes_per_client"]["optimizer"] > row["bytes_per_client"]["params"] / 2
     assert main(["bench", "--method", "nope"]) == 2
     assert "method: unknown method 'nope'" in capsys.readouterr().err
+
+
+def test_flop_model_matches_hand_count_and_roofline_bound():
+    from experiments.roofline import matmul_flops, roofline, update_cost
+
+    config = small_config(method="Ours+QAvg", td3=TD3Config(hidden=64, batch_size=32, warmup_steps=3))
+    cost = update_cost(config, envs.make_env("pendulum", config.env))
+    hand = matmul_flops(3, 1, 64, 32)
+    # XLA counts the matmuls plus the elementwise work (masks, ReLU, Adam), which is a few percent here
+    for piece in ("critic", "actor"):
+        assert hand[piece] <= cost["pieces"][piece]["flops"] <= 1.15 * hand[piece], piece
+    # AM's meta-gradient is second order: several actor updates' worth; drop/grow only every interval
+    assert cost["pieces"]["aux"]["flops"] > 2 * cost["pieces"]["actor"]["flops"]
+    w = cost["weights"]
+    assert w["actor"] == 0.5 and w["drop_grow"] == 1 / config.sparse.topology_interval
+    assert cost["flops"] == pytest.approx(sum(w[p] * cost["pieces"][p]["flops"] for p in cost["pieces"]))
+    bound = roofline({"flops": 1e9, "bytes": 1e8}, "NVIDIA H100 80GB HBM3")
+    assert bound["limited_by"] == "memory" and bound["bound_updates_per_s"] == pytest.approx(3.35e12 / 1e8)
+    assert roofline(cost, "cpu") is None
+
+
+def test_bench_peer_missing_is_a_clear_error(capsys, monkeypatch):
+    import builtins
+
+    real = builtins.__import__
+
+    def no_sb3(name, *args, **kwargs):
+        if name.startswith("stable_baselines3"):
+            raise ImportError("No module named 'stable_baselines3'")
+        return real(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", no_sb3)
+    assert main(["bench", "--clients", "2", "--steps", "2", "--hidden", "8", "--batch-size", "4", "--peer", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "fdrl bench: error:" in err and "bench extra" in err and "Traceback" not in err

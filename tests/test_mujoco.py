@@ -53,3 +53,25 @@ def test_short_run_of_each_mujoco_task(tmp_path, task):
     summary = json.loads((tmp_path / "r" / "summary.json").read_text())
     meta = json.loads((tmp_path / "r" / "config.json").read_text())
     assert np.isfinite(summary["final_return_mean"]) and meta["config"]["env"]["obs_noise"] == 1.0
+
+
+def test_fast_solver_is_brax_ant_setting_and_changes_halfcheetah_a_little():
+    fast, exact = brax_env("halfcheetah", "mjx", "fast"), brax_env("halfcheetah")
+    assert (int(fast.sys.opt.iterations), int(fast.sys.opt.ls_iterations)) == (1, 4)
+    assert int(exact.sys.opt.iterations) == 4  # the MJCF's own setting is left alone by default
+    assert envs.make_task("halfcheetah", solver="fast").name == "halfcheetah-fast"
+
+    @jax.jit
+    def rollout(key):
+        def run(env):
+            state = env.reset(key)
+            for i in range(5):
+                state = env.step(state, jnp.sin(jnp.arange(6.0) + i))
+            return state.obs
+        return run(fast), run(exact)
+
+    a, b = rollout(jax.random.key(0))
+    # one solver iteration instead of four: joint angles stay within 0.05 rad over five steps, but the
+    # contact forces differ enough that velocities do not (BENCHMARKS.md: an opt-in, not the default)
+    assert np.max(np.abs(a[:8] - b[:8])) < 0.05
+    assert np.max(np.abs(a[8:] - b[8:])) > 0.1

@@ -35,6 +35,22 @@ def test_er_mask_exact_count(shape, xi):
         assert int(m.sum()) == sparse.er_count(*shape, xi)
 
 
+def test_smallest_k_equals_stable_argsort_ranks_with_ties_and_infs():
+    # The reference: rank by a stable argsort (ties to the lower index), keep rank < k.
+    rng = np.random.default_rng(0)
+    fn = jax.jit(sparse.smallest_k)
+    for trial in range(40):
+        n = int(rng.integers(1, 60))
+        scores = rng.integers(-3, 4, n).astype(np.float32)  # many ties
+        scores[rng.random(n) < 0.2] = np.inf
+        if trial % 3 == 0:
+            scores = -np.abs(scores)  # -0.0 and 0.0 together, as in top-k of |w|
+        rank = np.empty(n, int)
+        rank[np.argsort(scores, kind="stable")] = np.arange(n)
+        for k in (0, 1, n // 2, n - 1, n, n + 2):
+            np.testing.assert_array_equal(np.asarray(fn(jnp.asarray(scores), k)), rank < k)
+
+
 def test_agent_init_exact_layer_counts_and_masked_weights():
     config = small_config()  # hidden 16, S 0.5 -> xi 4
     td3 = make_td3(config, 3, 1, 2.0)

@@ -1,0 +1,108 @@
+"""A FLOP and byte model of one client update, and the roofline bound it puts on a card.
+
+One client-update (experiments/bench.py) is one env step plus one critic update; every `policy_delay`
+steps also the actor update, the soft target updates and (AM) the auxiliary model's meta-gradient; every
+`topology_interval` steps (ST) drop/grow. Each piece is compiled on its own for ONE client and XLA's cost
+analysis gives its FLOPs and bytes accessed; the model is their schedule-weighted sum:
+
+    cost = env + act + critic + (actor + targets + aux) / policy_delay + drop_grow / topology_interval
+
+XLA counts every operation, not only the matmuls: masks, Adam, ReLUs, the TD target, the second-order
+terms of the meta-gradient. Its bytes are each fused kernel's operands and results, read from and written
+to device memory (no reuse across kernels): the traffic of the program as compiled, an upper bound on what
+a perfect fusion would move. `matmul_flops` counts the dense matmuls of plain TD3 by hand; the tests check
+XLA's count against it.
+
+Roofline: a client update cannot take less than max(FLOPs / peak FLOP/s, bytes / peak bandwidth). Peaks
+are the vendor's dense figures: f32 matmuls run on TF32 tensor cores by default in JAX on these cards.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from envs.dynamic import DynamicEnv
+from fdrl_jax.auxiliary import update_aux
+from fdrl_jax.client import drop_grow_agent
+from fdrl_jax.config import Config
+from fdrl_jax.replay import Batch
+from fdrl_jax.td3 import init_agent, make_td3, update_actor, update_critic, update_targets
+
+# device_kind fragment -> (dense TF32 tensor-core FLOP/s, memory bandwidth B/s), vendor datasheets (SXM)
+PEAKS = {
+    "H100": (494.7e12, 3.35e12),
+    "H200": (494.7e12, 4.8e12),
+    "A100": (156e12, 2.04e12),
+}
+
+
+def card_peaks(device_kind: str) -> tuple[float, float] | None:
+    for name, peaks in PEAKS.items():
+        if name in device_kind:
+            return peaks
+    return None
+
+
+def _cost(fn, *args) -> dict[str, float]:
+    analysis = jax.jit(fn).lower(*args).compile().cost_analysis()
+    if isinstance(analysis, (list, tuple)):  # older jax: one dict per computation
+        analysis = analysis[0]
+    return {"flops": float(analysis.get("flops", 0.0)), "bytes": float(analysis.get("bytes accessed", 0.0))}
+
+
+def update_cost(config: Config, env: DynamicEnv) -> dict:
+    """FLOPs and bytes of one client-update of `config` (per piece and in total, schedule-weighted)."""
+    td3 = make_td3(config, env.obs_dim, env.act_dim, env.max_action)
+    key = jax.random.key(0)
+    agent = init_agent(td3, key, key)
+    b = config.td3.batch_size
+    batch = Batch(jnp.ones((b, env.obs_dim)), jnp.zeros((b, env.act_dim)), jnp.zeros(b), jnp.ones((b, env.obs_dim)),
+                  jnp.zeros(b))
+    centre = env.sample_centre(key)
+    state = env.reset(key, centre)
+    pieces = {
+        "env": _cost(lambda s, a: env.step(key, s, a, centre), state, jnp.zeros(env.act_dim)),
+        "act": _cost(lambda a, o: td3.actor.apply(a.actor.variables, o), agent, state.obs),
+        "critic": _cost(lambda a, bt: update_critic(td3, a, bt, key), agent, batch),
+        "actor": _cost(lambda a, bt: update_actor(td3, a, bt), agent, batch),
+        "targets": _cost(lambda a: update_targets(td3, a), agent),
+    }
+    weights = {"env": 1.0, "act": 1.0, "critic": 1.0, "actor": 1 / config.td3.policy_delay,
+               "targets": 1 / config.td3.policy_delay}
+    if config.am:
+        pieces["aux"] = _cost(lambda a, bt: update_aux(td3, a, bt, bt, key), agent, batch)
+        weights["aux"] = 1 / config.td3.policy_delay
+    if config.st and config.sparse.sparsity > 0 and config.sparse.drop_fraction > 0:
+        pieces["drop_grow"] = _cost(lambda a: drop_grow_agent(a, key, jnp.float32(0.1)), agent)
+        weights["drop_grow"] = 1 / config.sparse.topology_interval
+    total = {m: sum(weights[p] * pieces[p][m] for p in pieces) for m in ("flops", "bytes")}
+    return {"pieces": pieces, "weights": weights, **total}
+
+
+def roofline(cost: dict, device_kind: str) -> dict | None:
+    """The bound in client-updates/s on this card, and which resource sets it; None for unknown cards."""
+    peaks = card_peaks(device_kind)
+    if peaks is None:
+        return None
+    flops_s, bytes_s = peaks
+    compute, memory = flops_s / cost["flops"], bytes_s / cost["bytes"]
+    return {"bound_updates_per_s": min(compute, memory), "compute_bound": compute, "memory_bound": memory,
+            "limited_by": "compute" if compute < memory else "memory", "peak_flops": flops_s, "peak_bytes_s": bytes_s}
+
+
+def matmul_flops(obs_dim: int, act_dim: int, hidden: int, batch: int) -> dict[str, int]:
+    """Dense matmul FLOPs of plain TD3's critic and actor updates, by hand (2 per multiply-add).
+
+    Forward of a layer n_in -> n_out on B rows: 2 B n_in n_out; its weight gradient the same; its input
+    gradient the same, needed for every layer but a network's first (nothing upstream to differentiate)."""
+    h = hidden
+    actor = [(obs_dim, h), (h, h), (h, act_dim)]
+    critic = [(obs_dim + act_dim, h), (h, h), (h, 1)]
+    fwd = lambda layers: sum(2 * batch * i * o for i, o in layers)
+    input_grads = lambda layers: sum(2 * batch * i * o for i, o in layers[1:])
+    # critic update: target actor and both target critics forward, both critics forward and backward
+    critic_update = fwd(actor) + 2 * fwd(critic) + 2 * (2 * fwd(critic) + input_grads(critic))
+    # actor update: actor forward, Q1 forward, Q1 input gradients (down to the action input), actor backward
+    q1_to_action = input_grads(critic) + 2 * batch * act_dim * h
+    actor_update = 2 * fwd(actor) + input_grads(actor) + fwd(critic) + q1_to_action
+    return {"critic": critic_update, "actor": actor_update}
