@@ -23,6 +23,34 @@ def _run_control(p: argparse.ArgumentParser, out_default: str | None) -> None:
     p.add_argument("--checkpoint-every", type=_non_negative_int, default=0, metavar="ROUNDS",
                    help="save the whole round state every ROUNDS rounds (default 0: only on Ctrl-C)")
     p.add_argument("--tensorboard", action="store_true", help="also write TensorBoard event files (tensorboardX)")
+    p.add_argument("--devices", type=_positive_int, default=None, metavar="N",
+                   help="shard the clients over N devices (default: all of them when there are several)")
+    p.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                   help="multi-host: process 0's address (else JAX_COORDINATOR_ADDRESS, or the cluster's own)")
+    p.add_argument("--num-processes", type=_positive_int, default=None, help="multi-host: number of processes")
+    p.add_argument("--process-id", type=_non_negative_int, default=None, help="multi-host: this process's index")
+
+
+def _distributed(coordinator: str | None, num_processes: int | None, process_id: int | None) -> None:
+    """jax.distributed.initialize from the flags, else from JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES /
+    JAX_PROCESS_ID; nothing when neither names a coordinator (one process)."""
+    import os
+
+    coordinator = coordinator or os.environ.get("JAX_COORDINATOR_ADDRESS")
+    if coordinator is None:
+        if num_processes not in (None, 1):
+            raise ConfigError("coordinator", "--num-processes > 1 needs --coordinator HOST:PORT")
+        return
+    env_int = lambda name: int(os.environ[name]) if name in os.environ else None
+    num_processes = num_processes or env_int("JAX_NUM_PROCESSES")
+    process_id = process_id if process_id is not None else env_int("JAX_PROCESS_ID")
+    if num_processes is None or process_id is None:
+        raise ConfigError("coordinator", "needs --num-processes and --process-id (or JAX_NUM_PROCESSES, JAX_PROCESS_ID)")
+    if not 0 <= process_id < num_processes:
+        raise ConfigError("process_id", f"got {process_id}; must be in [0, {num_processes})")
+    import jax
+
+    jax.distributed.initialize(coordinator, num_processes, process_id)
 
 
 def _parser() -> OneLineParser:
@@ -118,6 +146,13 @@ def _non_negative_int(text: str) -> int:
     return value
 
 
+def _positive_int(text: str) -> int:
+    value = _non_negative_int(text) if text.strip().lstrip("-").isdigit() else -1
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
+    return value
+
+
 def _positive_ints(text: str) -> list[int]:
     try:
         values = [int(t) for t in text.split(",")]
@@ -168,7 +203,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if command == "report":
         return _report(args["folder"], args["out"], args["iqm"], not args["no_plots"])
-    control = {k: args.pop(k) for k in ("no_progress", "force", "resume", "checkpoint_every", "tensorboard")}
+    control = {k: args.pop(k) for k in ("no_progress", "force", "resume", "checkpoint_every", "tensorboard", "devices",
+                                        "coordinator", "num_processes", "process_id")}
     out, prog = args.pop("out"), f"fdrl {command}"
     try:
         if command == "run":
@@ -196,13 +232,15 @@ def main(argv: list[str] | None = None) -> int:
     from experiments.runner import Interrupted, RunError, run, run_cells
 
     kw = dict(progress=not control["no_progress"], force=control["force"], resume=control["resume"],
-              checkpoint_every=control["checkpoint_every"], tensorboard=control["tensorboard"])
+              checkpoint_every=control["checkpoint_every"], tensorboard=control["tensorboard"],
+              devices=control["devices"])
     try:
+        _distributed(control["coordinator"], control["num_processes"], control["process_id"])
         if cells is None:
             run(config, out, name, **kw)
             return 0
         _, errors = run_cells(cells, out, **kw)
-    except (TaskUnavailable, RunError) as err:
+    except (TaskUnavailable, RunError, ConfigError) as err:
         sys.stderr.write(f"{prog}: error: {err}\n")
         return getattr(err, "code", 2)
     except Interrupted as err:

@@ -28,7 +28,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, Ti
 
 import fdrl_jax
 from envs import make_env
-from fdrl_jax import sparse
+from fdrl_jax import sharding, sparse
 from fdrl_jax.config import Config, local_steps, validate
 from fdrl_jax.replay import replay_bytes
 from fdrl_jax.round import make_chunk_fn, make_federation
@@ -156,11 +156,14 @@ class Plan(NamedTuple):
     fed: Any
     chunk: Any  # the jitted chunk function
     init_args: tuple  # (keys,) or (keys, psi): the runs' keys and noise levels
+    init: Any  # the jitted init of every run (placed on the mesh when sharded)
+    shardings: Any  # the state's NamedShardings, or None on one device
 
 
 def plan_group(group: list[Cell], out_root: str | Path, *, force: bool = False, resume: bool = False,
-               checkpoint_every: int = 0, console: Console | None = None) -> Plan | None:
-    """Check the group's folders and build its program; None when every cell is finished (and not forced)."""
+               checkpoint_every: int = 0, console: Console | None = None, devices: int | None = None) -> Plan | None:
+    """Check the group's folders and build its program; None when every cell is finished (and not forced).
+    `devices`: shard the clients over that many devices (default: all, when there are several)."""
     console = console or Console()
     folders = [RunFolder(Path(out_root) / safe_name(c.name)) for c in group]
     todo = [(c, f) for c, f in zip(group, folders) if force or not f.finished(c.config.to_dict())]
@@ -186,16 +189,29 @@ def plan_group(group: list[Cell], out_root: str | Path, *, force: bool = False, 
     if getattr(env.task, "host", False) and (checkpoint_every or resume):
         raise RunError(f"checkpoints: {config.task} is stepped on the host (gymnasium), whose environment state "
                        "cannot be saved; run it without --checkpoint-every/--resume")
+    host = getattr(env.task, "host", False)
+    if host and (devices or 1) > 1:
+        raise RunError(f"devices: {config.task} is stepped on the host (gymnasium) and cannot be sharded; "
+                       "run it with --devices 1")
+    n_devices = devices if devices is not None else 1 if host else len(jax.devices())
+    mesh = None
+    if n_devices > 1 or (devices is not None and not host):
+        try:
+            mesh = sharding.client_mesh(n_devices)
+            sharding.check_clients(config.clients, mesh)
+        except sharding.ShardingError as err:
+            raise RunError(str(err)) from None
     strategy = make_strategy(config, env)
     fed = make_federation(config, env, strategy)
     chunk_rounds = min(config.chunk_rounds, config.rounds)
-    chunk = jax.jit(make_chunk_fn(fed.round, chunk_rounds, config.rounds), donate_argnums=0)
     keys = jnp.concatenate([jax.random.split(jax.random.key(c.config.seed), c.config.seeds) for c, _ in todo])
     init_args = (keys,)
     if env.noise_leaf:  # each run's psi, in the clients' centres from the first reset on
         init_args += (jnp.asarray(np.concatenate([np.full(c.config.seeds, c.config.env.obs_noise, np.float32)
                                                   for c, _ in todo])),)
-    return Plan(group, todo, env, strategy, fed, chunk, init_args)
+    chunk, init, shardings = sharding.jit_sharded(make_chunk_fn(fed.round, chunk_rounds, config.rounds),
+                                                  jax.vmap(fed.init), init_args, mesh)
+    return Plan(group, todo, env, strategy, fed, chunk, init_args, init, shardings)
 
 
 def lower_plan(plan: Plan):
@@ -213,7 +229,7 @@ def timed_compile(lowered) -> tuple[Any, float]:
 def run_group(group: list[Cell], out_root: str | Path, *, force: bool = False, resume: bool = False,
               checkpoint_every: int = 0, progress: bool = True, tensorboard: bool = False,
               console: Console | None = None, on_chunk: Callable[[int], None] | None = None,
-              plan: Plan | None = None, compiled: Future | None = None) -> list[dict]:
+              plan: Plan | None = None, compiled: Future | None = None, devices: int | None = None) -> list[dict]:
     """Run the cells of one group (see `group_cells`) batched; returns their summaries (finished cells'
     existing summaries included). `on_chunk(rounds_done)` is called as each chunk's results arrive; a
     KeyboardInterrupt raised there is handled as Ctrl-C is (tests use it to interrupt at a given round).
@@ -221,7 +237,7 @@ def run_group(group: list[Cell], out_root: str | Path, *, force: bool = False, r
     console = console or Console()
     if plan is None:
         plan = plan_group(group, out_root, force=force, resume=resume, checkpoint_every=checkpoint_every,
-                          console=console)
+                          console=console, devices=devices)
     if plan is None:
         return [RunFolder(Path(out_root) / safe_name(c.name)).summary() for c in group]
     todo, env, strategy, fed = plan.todo, plan.env, plan.strategy, plan.fed
@@ -229,7 +245,7 @@ def run_group(group: list[Cell], out_root: str | Path, *, force: bool = False, r
     chunk_rounds = min(config.chunk_rounds, config.rounds)
     seeds = [c.config.seeds for c, _ in todo]
     offsets = np.cumsum([0] + seeds)
-    state = jax.jit(jax.vmap(fed.init))(*plan.init_args)
+    state = plan.init(*plan.init_args)
 
     cell_slice = lambda tree, j: jax.tree.map(lambda x: x[offsets[j]:offsets[j + 1]], tree)
     start = 0
@@ -242,6 +258,8 @@ def run_group(group: list[Cell], out_root: str | Path, *, force: bool = False, r
         start = max(common)
         parts = [ck.restore(cell_slice(state, j), start)[1] for j, ck in enumerate(checkpoints)]
         state = jax.tree.map(lambda *xs: jnp.concatenate(xs), *parts)
+        if plan.shardings is not None:
+            state = jax.device_put(state, plan.shardings)
         console.print(f"resuming {', '.join(c.name for c, _ in todo)} at round {start + 1}")
     elif resume and any(f.started() for _, f in todo):
         console.print("[yellow]--resume: no checkpoint found; starting over[/]")
@@ -384,7 +402,7 @@ def run_cells(cells: list[Cell], out_root: str | Path, compile_workers: int | No
     for group in group_cells(cells):
         try:
             planned.append((group, plan_group(group, out_root, force=kw.get("force", False),
-                                              resume=kw.get("resume", False),
+                                              resume=kw.get("resume", False), devices=kw.get("devices"),
                                               checkpoint_every=kw.get("checkpoint_every", 0), console=console)))
         except RunError as err:
             console.print(f"[red]error:[/] {err}")

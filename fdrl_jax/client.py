@@ -104,7 +104,7 @@ def make_client_update(config: Config, env: DynamicEnv, strategy: Strategy) -> C
         env_state = env.reset(k_env, centre)
         return ClientState(
             agent=agent,
-            buffer=replay_init(capacity, env.obs_dim, env.act_dim),
+            buffer=replay_init(capacity, env.obs_dim, env.act_dim, jnp.dtype(t_cfg.buffer_dtype)),
             env=env_state,
             # host tasks evaluate on an environment of their own; JAX tasks only need its structure here
             eval_env=env.reset(k_eval, centre) if getattr(env.task, "host", False) else env_state,

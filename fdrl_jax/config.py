@@ -19,6 +19,9 @@ class ConfigError(ValueError):
         super().__init__(f"{field_name}: {message}")
 
 
+BUFFER_DTYPES = ("float32", "bfloat16", "float16")
+
+
 @dataclass(frozen=True)
 class TD3Config:
     """TD3 (Fujimoto et al. 2018) defaults; paper Eq. 1-3."""
@@ -36,6 +39,9 @@ class TD3Config:
     exploration_noise: float = 0.1  # times max_action
     warmup_steps: int | None = None  # uniform random actions, no updates, per client; None = task's, else 1000
     buffer_size: int = 1_000_000  # capped at the run's steps per client
+    # float32 | bfloat16 | float16: what the replay buffer stores (sampled batches are float32 again);
+    # half of float32's memory, e.g. for the paper's MuJoCo schedule at many clients; rounds observations
+    buffer_dtype: str = "float32"
 
 
 @dataclass(frozen=True)
@@ -253,6 +259,7 @@ def validate(config: Config) -> Config:
     _check(t.policy_delay >= 1, "td3.policy_delay", f"got {t.policy_delay}; must be an integer >= 1")
     _check(t.warmup_steps >= 1, "td3.warmup_steps", f"got {t.warmup_steps}; must be an integer >= 1")
     _check(t.buffer_size >= 1, "td3.buffer_size", f"got {t.buffer_size}; must be an integer >= 1")
+    _choice(t.buffer_dtype, "td3.buffer_dtype", BUFFER_DTYPES)
     s = config.sparse
     _check(0 <= s.sparsity < 1, "sparse.sparsity", f"got {s.sparsity}; must be in [0, 1)")
     _check(s.topology_interval >= 1, "sparse.topology_interval", f"got {s.topology_interval}; must be an integer >= 1")

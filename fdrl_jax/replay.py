@@ -46,7 +46,7 @@ def replay_add(buffer: ReplayBuffer, transition: Batch) -> ReplayBuffer:
 def replay_sample(buffer: ReplayBuffer, key: jax.Array, batch_size: int) -> Batch:
     """Uniform sample with replacement among the valid entries (the buffer must hold at least one)."""
     idx = jax.random.randint(key, (batch_size,), 0, jnp.maximum(buffer.size, 1))
-    return jax.tree.map(lambda d: d[idx], buffer.data)
+    return jax.tree.map(lambda d: d[idx].astype(jnp.float32), buffer.data)
 
 
 def replay_bytes(buffer: ReplayBuffer) -> int:

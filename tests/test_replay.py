@@ -26,3 +26,17 @@ def test_ring_buffer_wraps_and_samples_valid_entries():
     assert set(np.asarray(s.reward).tolist()) == {3.0, 4.0, 5.0, 6.0}
     np.testing.assert_array_equal(s.obs[:, 0], s.reward)  # rows stay aligned
     np.testing.assert_array_equal(s.terminated, s.reward % 2)
+
+
+def test_half_precision_buffer_halves_bytes_and_samples_float32():
+    from fdrl_jax.replay import replay_bytes
+
+    full, half = replay_init(8, 3, 1), replay_init(8, 3, 1, jnp.bfloat16)
+    assert replay_bytes(full) == 8 * (3 + 1 + 1 + 3 + 1) * 4 and replay_bytes(half) == replay_bytes(full) // 2
+    half = replay_add(half, Batch(jnp.array([1.0, 0.1, 3.0]), jnp.array([-0.5]), jnp.asarray(2.0),
+                                  jnp.array([1.0, 0.2, 3.0]), jnp.asarray(0.0)))
+    s = replay_sample(half, jax.random.key(0), 4)
+    assert s.obs.dtype == jnp.float32
+    # 0.1 is not a bfloat16: stored rounded to 8 bits of mantissa (0.10009765625); 1, 3, -0.5 exactly
+    np.testing.assert_array_equal(s.obs[0], np.array([1.0, 0.10009765625, 3.0], np.float32))
+    np.testing.assert_array_equal(s.action[:, 0], -0.5)

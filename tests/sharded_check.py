@@ -1,0 +1,44 @@
+"""Run by tests/test_sharding.py in a fresh interpreter with 8 fake CPU devices (XLA_FLAGS is read at
+import): one chunk of rounds of each method, unsharded and sharded over 1, 2, 4, 8 devices."""
+import json
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import envs
+from fdrl_jax import sharding
+from fdrl_jax.config import Config, SparseConfig, TD3Config, validate
+from fdrl_jax.round import make_chunk_fn, make_federation
+from fdrl_jax.strategies import make_strategy
+
+
+def metrics_of(config, devices):
+    env = envs.make_env(config.task, config.env)
+    fed = make_federation(config, env, make_strategy(config, env))
+    keys = jax.random.split(jax.random.key(0), 2)  # two runs: the runs axis stays whole
+    mesh = None if devices is None else sharding.client_mesh(devices)
+    chunk, init, _ = sharding.jit_sharded(make_chunk_fn(fed.round, 2, 2), jax.vmap(fed.init), (keys,), mesh)
+    state = init(keys)
+    hlo = chunk.lower(state, 0).compile().as_text()
+    _, metrics = chunk(state, 0)
+    return jax.tree.map(np.asarray, metrics), hlo
+
+
+out = {}
+for method in sys.argv[1:]:
+    config = validate(Config(task="pendulum", method=method, clients=8, rounds=2, local_steps=12, chunk_rounds=2,
+                             td3=TD3Config(hidden=16, batch_size=8, warmup_steps=4),
+                             sparse=SparseConfig(topology_interval=4)))
+    reference, _ = metrics_of(config, None)
+    for devices in (1, 2, 4, 8):
+        metrics, hlo = metrics_of(config, devices)
+        # differences relative to each metric's scale (not elementwise: aux_l2 = tanh(J2 - J1) is a
+        # difference of near-equal numbers, whose own relative error is large at float32 rounding)
+        worst = max(float(np.max(np.abs(metrics[k] - reference[k])) / max(1.0, float(np.max(np.abs(reference[k])))))
+                    for k in reference)
+        exact = all(np.array_equal(metrics[k], reference[k]) for k in reference)
+        out[f"{method}/{devices}"] = {"worst_rel": worst, "bit_equal": exact,
+                                      "all_reduce": "all-reduce" in hlo, "all_gather": "all-gather" in hlo}
+print(json.dumps(out))

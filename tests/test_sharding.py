@@ -1,0 +1,55 @@
+"""Clients sharded over fake CPU devices give the metrics of one device (fdrl_jax/sharding.py)."""
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from experiments.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _fake_devices(n: int) -> dict:
+    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={n}", JAX_PLATFORMS="cpu")
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    return env
+
+
+def test_1_2_4_8_devices_match_one_device_for_fedavg_and_distillation():
+    # Ours+QAvg: averaging, top-k pruning and AM; FRD: distillation of a sharded set of clients
+    done = subprocess.run([sys.executable, str(ROOT / "tests" / "sharded_check.py"), "Ours+QAvg", "FRD"],
+                          env=_fake_devices(8), capture_output=True, text=True, timeout=1200)
+    assert done.returncode == 0, done.stderr[-3000:]
+    result = json.loads(done.stdout.strip().splitlines()[-1])
+    for name, r in result.items():
+        devices = int(name.split("/")[1])
+        # the mean over clients sums in another order once split: equal to float32 rounding, not bit for bit
+        assert r["worst_rel"] < 1e-5, (name, r)
+        assert r["all_reduce"] == (devices > 1), (name, r)  # aggregation became a cross-device reduction
+    assert result["Ours+QAvg/1"]["bit_equal"] and result["FRD/1"]["bit_equal"]
+
+
+def test_clients_must_divide_over_devices(tmp_path, capsys):
+    argv = ["run", "--clients", "3", "--devices", "2", "--rounds", "1", "--local-steps", "4", "--no-progress",
+            "--out", str(tmp_path)]
+    assert main(argv) == 2  # this process has one device: asking for two is the error
+    assert "devices: got 2; this job sees 1 device(s)" in capsys.readouterr().err
+    code = ("from experiments.cli import main; import sys; sys.exit(main(['run', '--clients', '3', '--rounds', '1', "
+            f"'--local-steps', '4', '--no-progress', '--out', {str(tmp_path)!r}]))")
+    done = subprocess.run([sys.executable, "-c", code], env=_fake_devices(2), capture_output=True, text=True,
+                          timeout=600)
+    assert done.returncode == 2 and "clients: got 3, which does not divide over 2 devices" in done.stderr
+    assert not any(tmp_path.iterdir())  # nothing was written
+
+
+@pytest.mark.parametrize("argv,message", [
+    (["--num-processes", "2"], "--num-processes > 1 needs --coordinator"),
+    (["--coordinator", "localhost:1234"], "needs --num-processes and --process-id"),
+    (["--coordinator", "localhost:1234", "--num-processes", "2", "--process-id", "2"], "process_id: got 2"),
+])
+def test_multi_host_flags_are_checked(tmp_path, capsys, argv, message):
+    assert main(["run", "--rounds", "1", "--out", str(tmp_path), *argv]) == 2
+    assert message in capsys.readouterr().err
