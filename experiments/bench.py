@@ -22,6 +22,9 @@ import jax
 import jax.numpy as jnp
 
 import envs
+from jax.sharding import NamedSharding, PartitionSpec as P
+
+from fdrl_jax import sharding
 from fdrl_jax.communication import tree_bytes
 from fdrl_jax.config import Config, validate
 from fdrl_jax.replay import replay_bytes
@@ -41,7 +44,9 @@ def client_bytes(client) -> dict[str, int]:
     }
 
 
-def bench_updates(config: Config, clients: int, seeds: int = 1, steps: int = 100, repeats: int = 5) -> dict:
+def bench_updates(config: Config, clients: int, seeds: int = 1, steps: int = 100, repeats: int = 5,
+                  devices: int | None = None) -> dict:
+    """`devices`: time the sharded code path, clients split over that many devices (fdrl_jax.sharding)."""
     config = validate(config.replace(clients=clients, seeds=seeds, rounds=1, local_steps=steps))
     env = envs.make_env(config.task, config.env)
     fed = make_federation(config, env, make_strategy(config, env))
@@ -53,8 +58,16 @@ def bench_updates(config: Config, clients: int, seeds: int = 1, steps: int = 100
         return out, metrics["critic_loss"]
 
     state = jax.jit(jax.vmap(fed.init))(jax.random.split(jax.random.key(config.seed), seeds)).clients
+    jitted = jax.jit(local, donate_argnums=0)
+    if devices is not None:
+        mesh = sharding.client_mesh(devices)
+        sharding.check_clients(clients, mesh)
+        split = jax.tree.map(lambda _: NamedSharding(mesh, P(None, sharding.CLIENTS)), state)
+        state = jax.device_put(state, split)
+        jitted = jax.jit(local, donate_argnums=0, in_shardings=(split,),
+                         out_shardings=(split, NamedSharding(mesh, P(None, sharding.CLIENTS))))
     t0 = time.perf_counter()
-    compiled = jax.jit(local, donate_argnums=0).lower(state).compile()
+    compiled = jitted.lower(state).compile()
     compile_s = time.perf_counter() - t0
     state, loss = compiled(state)
     jax.block_until_ready(loss)
@@ -70,6 +83,7 @@ def bench_updates(config: Config, clients: int, seeds: int = 1, steps: int = 100
     per_client = client_bytes(jax.tree.map(lambda x: x[0, 0], state))
     return {
         "task": config.task, "label": config.label, "clients": clients, "seeds": seeds, "steps": steps,
+        "devices": devices,
         "hidden": config.td3.hidden, "batch_size": config.td3.batch_size,
         "compile_s": compile_s, "median_s": median, "spread": (max(times) - min(times)) / median,
         "client_updates_per_s": updates / median,
@@ -92,7 +106,7 @@ def _with_model(row: dict, config: Config) -> dict:
 
 
 def main_bench(config: Config, clients: list[int], seeds: list[int], steps: int, repeats: int, plain: bool,
-               out: str | None, peer: int = 0, peer_steps: int = 1000) -> list[dict]:
+               out: str | None, peer: int = 0, peer_steps: int = 1000, devices: list[int] | None = None) -> list[dict]:
     """Every (K, seeds) of `config`, plain TD3 beside it (`plain`), and stable-baselines3's TD3 with `peer`
     agents timed one after another (0: no peer). Rows go to `out` as they come; a table is printed last."""
     from rich.console import Console
@@ -115,6 +129,13 @@ def main_bench(config: Config, clients: list[int], seeds: list[int], steps: int,
         for s in seeds:
             for c in labels:
                 row = bench_updates(c, k, s, steps, repeats)
+                for d in devices or []:  # the sharded code path beside the unsharded one
+                    shard_row = bench_updates(c, k, s, steps, repeats, devices=d)
+                    shard_row["x_unsharded_time"] = row["client_updates_per_s"] / shard_row["client_updates_per_s"]
+                    console.print(f"{c.label:>12} {c.task} K={k} sharded over {d} device(s): "
+                                  f"{shard_row['client_updates_per_s']:,.0f} client-updates/s, "
+                                  f"{shard_row['x_unsharded_time']:.3f}x the unsharded time")
+                    rows.append(shard_row)
                 if c.label not in models:
                     models[c.label] = _with_model(row, c)
                 row = {**row, **{f: models[c.label][f] for f in ("flops_per_update", "bytes_per_update")}}
@@ -144,7 +165,7 @@ def main_bench(config: Config, clients: list[int], seeds: list[int], steps: int,
 def summary_table(rows: list[dict]):
     from rich.table import Table
 
-    learner = [r for r in rows if "clients" in r]
+    learner = [r for r in rows if "clients" in r and r.get("devices") is None]
     device = learner[0]["device"] if learner else ""
     table = Table(title=f"client-updates/s on {device} (jax {jax.__version__})")
     for col in ("method", "task", "K", "seeds", "updates/s", "spread", "x plain time", "x SB3", "GFLOP/update",

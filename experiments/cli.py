@@ -50,6 +50,7 @@ def _distributed(coordinator: str | None, num_processes: int | None, process_id:
         raise ConfigError("process_id", f"got {process_id}; must be in [0, {num_processes})")
     import jax
 
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")  # CPU backend only: collectives across processes
     jax.distributed.initialize(coordinator, num_processes, process_id)
 
 
@@ -102,6 +103,8 @@ def _parser() -> OneLineParser:
     learner.add_argument("--peer", type=int, default=0, metavar="N",
                          help="also time stable-baselines3's TD3, N agents one after another (the bench extra)")
     learner.add_argument("--peer-steps", type=_positive_ints, default="1000", help="timed steps per SB3 agent")
+    learner.add_argument("--devices", type=_positive_ints, default=None,
+                         help="comma list: also time the sharded code path over that many devices")
     learner.add_argument("--out", default=None, help="JSON file for the rows")
     bench = sub.add_parser(
         "bench-envs",
@@ -193,11 +196,12 @@ def main(argv: list[str] | None = None) -> int:
         from envs import TaskUnavailable
         from experiments.bench import main_bench
         from experiments.bench_sb3 import PeerUnavailable
+        from fdrl_jax.sharding import ShardingError
 
         try:
             main_bench(config, args["clients"], args["seeds"], args["steps"][0], args["repeats"][0], args["plain"],
-                       args["out"], args["peer"], args["peer_steps"][0])
-        except (TaskUnavailable, PeerUnavailable) as err:
+                       args["out"], args["peer"], args["peer_steps"][0], args["devices"])
+        except (TaskUnavailable, PeerUnavailable, ShardingError) as err:
             sys.stderr.write(f"fdrl bench: error: {err}\n")
             return 2
         return 0

@@ -264,18 +264,23 @@ def run_group(group: list[Cell], out_root: str | Path, *, force: bool = False, r
     elif resume and any(f.started() for _, f in todo):
         console.print("[yellow]--resume: no checkpoint found; starting over[/]")
 
-    first = jax.tree.map(lambda x: x[0, 0], state.clients)  # run 0, client 0: sparsity and buffer size
+    # run 0, client 0: sparsity and buffer size (gathered to every process when the clients are sharded)
+    first = sharding.gather(lambda c: jax.tree.map(lambda x: x[0, 0], c), state.clients, plan.shardings)
     agent0, buffer0 = first.agent, first.buffer
+    primary = jax.process_index() == 0  # multi-host: every process computes, process 0 alone writes files
+    if not primary:
+        console = Console(quiet=True)
     per_round, last_row, logs, writers = [], [], [], []
     for (c, f), s in zip(todo, seeds):
-        f.path.mkdir(parents=True, exist_ok=True)
-        f.summary_path.unlink(missing_ok=True)  # a forced or resumed cell is unfinished until its new summary
-        f.write_json("config.json", _meta(c, strategy, agent0, buffer0, group))
-        rows = f.truncate_rows(start)
+        if primary:
+            f.path.mkdir(parents=True, exist_ok=True)
+            f.summary_path.unlink(missing_ok=True)  # a forced or resumed cell is unfinished until its new summary
+            f.write_json("config.json", _meta(c, strategy, agent0, buffer0, group))
+        rows = f.truncate_rows(start) if primary else f.rows(start)
         per_round.append(per_round_returns(rows, s))
         last_row.append(rows[-1] if rows else None)
-        logs.append(f.metrics_path.open("a"))
-        writers.append(_tensorboard(f.path) if tensorboard else None)
+        logs.append(f.metrics_path.open("a") if primary else open(os.devnull, "w"))
+        writers.append(_tensorboard(f.path) if tensorboard and primary else None)
     names = ", ".join(c.name for c, _ in todo)
     console.print(f"[bold]{config.label}[/] on {config.task}: {config.clients} clients × {sum(seeds)} run(s) "
                   f"({names}), {config.rounds} rounds × {local_steps(config)} steps → {out_root}")
@@ -381,7 +386,8 @@ def run_group(group: list[Cell], out_root: str | Path, *, force: bool = False, r
                                     "download_bytes_sparse")},
             "run_dir": str(f.path),
         }
-        f.write_json("summary.json", summary)
+        if primary:
+            f.write_json("summary.json", summary)
         summaries.append(summary)
         std = f" ± {summary['final_return_std']:.2f}" if s > 1 else ""
         console.print(f"[bold]{c.name}[/] final return (mean of the last {summary['final_window']} rounds): "

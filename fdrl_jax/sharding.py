@@ -64,3 +64,11 @@ def jit_sharded(chunk_fn, init_fn, init_args: tuple, mesh: Mesh | None):
     whole = NamedSharding(mesh, P())
     chunk = jax.jit(chunk_fn, donate_argnums=0, in_shardings=(shardings, whole), out_shardings=(shardings, whole))
     return chunk, jax.jit(init_fn, out_shardings=shardings), shardings
+
+
+def gather(fn, tree: Any, shardings: Any) -> Any:
+    """`fn(tree)` with its result replicated on every device, so that every process can read it."""
+    if shardings is None:
+        return fn(tree)
+    mesh = jax.tree.leaves(shardings)[0].mesh
+    return jax.jit(fn, out_shardings=NamedSharding(mesh, P()))(tree)

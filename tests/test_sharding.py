@@ -53,3 +53,30 @@ def test_clients_must_divide_over_devices(tmp_path, capsys):
 def test_multi_host_flags_are_checked(tmp_path, capsys, argv, message):
     assert main(["run", "--rounds", "1", "--out", str(tmp_path), *argv]) == 2
     assert message in capsys.readouterr().err
+
+
+def test_two_processes_over_loopback_equal_one_process(tmp_path):
+    import socket
+
+    import numpy as np
+
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        port = s.getsockname()[1]
+    argv = [sys.executable, "-m", "experiments.cli", "run", "--method", "FRD", "--clients", "2", "--rounds", "2",
+            "--local-steps", "10", "--td3.hidden", "16", "--td3.batch-size", "8", "--td3.warmup-steps", "5",
+            "--no-progress", "--out", str(tmp_path)]
+    hosts = [subprocess.Popen(argv + ["--name", "two", "--coordinator", f"localhost:{port}", "--num-processes", "2",
+                                      "--process-id", str(i)], env=_fake_devices(1), cwd=ROOT,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for i in range(2)]
+    outs = [h.communicate(timeout=600) for h in hosts]
+    assert [h.returncode for h in hosts] == [0, 0], outs[0][1][-2000:] + outs[1][1][-2000:]
+    assert "final return" in outs[0][0] and "final return" not in outs[1][0]  # process 0 alone reports
+    one = subprocess.run(argv + ["--name", "one"], env=_fake_devices(1), cwd=ROOT, capture_output=True, timeout=600)
+    assert one.returncode == 0
+    rows = lambda name: [json.loads(line) for line in (tmp_path / name / "metrics.jsonl").read_text().splitlines()]
+    two, single = rows("two"), rows("one")
+    assert len(two) == len(single) == 2  # written once, by process 0
+    for a, b in zip(two, single):
+        for k in ("eval_return", "critic_loss", "actor_loss", "q"):
+            np.testing.assert_allclose(a[k], b[k], rtol=1e-5, err_msg=k)
