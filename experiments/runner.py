@@ -194,6 +194,8 @@ def plan_group(group: list[Cell], out_root: str | Path, *, force: bool = False, 
         raise RunError(f"devices: {config.task} is stepped on the host (gymnasium) and cannot be sharded; "
                        "run it with --devices 1")
     n_devices = devices if devices is not None else 1 if host else len(jax.devices())
+    if devices is None and n_devices > 1:  # by default, as many devices as divide the clients evenly
+        n_devices = max(d for d in range(1, n_devices + 1) if config.clients % d == 0)
     mesh = None
     if n_devices > 1 or (devices is not None and not host):
         try:

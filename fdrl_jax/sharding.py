@@ -6,8 +6,9 @@ sharding propagation turns the clients-axis reductions of aggregation into all-r
 (top-k pruning then runs on the replicated aggregate, the same on every device). Metrics come back
 replicated, so every process can read them; only process 0 writes files.
 
-Client counts must divide the number of devices' multiple: K % devices == 0 (checked before tracing,
-with a message that names both). Padding with idle clients would change every mean over clients.
+The clients must split evenly: K % devices == 0 (checked before tracing, with a message that names
+both; the runner's default picks the most devices that divide K). Padding with idle clients would change
+every mean over clients.
 """
 from __future__ import annotations
 

@@ -37,12 +37,16 @@ def test_clients_must_divide_over_devices(tmp_path, capsys):
             "--out", str(tmp_path)]
     assert main(argv) == 2  # this process has one device: asking for two is the error
     assert "devices: got 2; this job sees 1 device(s)" in capsys.readouterr().err
-    code = ("from experiments.cli import main; import sys; sys.exit(main(['run', '--clients', '3', '--rounds', '1', "
-            f"'--local-steps', '4', '--no-progress', '--out', {str(tmp_path)!r}]))")
+    code = ("from experiments.cli import main; import sys; sys.exit(main(['run', '--clients', '3', '--devices', '2', "
+            f"'--rounds', '1', '--local-steps', '4', '--no-progress', '--out', {str(tmp_path)!r}]))")
     done = subprocess.run([sys.executable, "-c", code], env=_fake_devices(2), capture_output=True, text=True,
                           timeout=600)
     assert done.returncode == 2 and "clients: got 3, which does not divide over 2 devices" in done.stderr
     assert not any(tmp_path.iterdir())  # nothing was written
+    # without --devices: the most devices that divide 3 clients evenly, here 1 of the 2
+    done = subprocess.run([sys.executable, "-c", code.replace("'--devices', '2', ", "")], env=_fake_devices(2),
+                          capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
 
 
 @pytest.mark.parametrize("argv,message", [
