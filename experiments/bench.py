@@ -93,11 +93,9 @@ def bench_updates(config: Config, clients: int, seeds: int = 1, steps: int = 100
     }
 
 
-def _with_model(row: dict, config: Config) -> dict:
+def _with_model(row: dict, cost: dict) -> dict:
     """The row with the FLOP/byte model of one client update and its place under the card's roofline."""
-    cost = update_cost(config, envs.make_env(config.task, config.env))
-    row = {**row, "flops_per_update": cost["flops"], "bytes_per_update": cost["bytes"],
-           "model_pieces": cost["pieces"]}
+    row = {**row, "flops_per_update": cost["flops"], "bytes_per_update": cost["bytes"]}
     bound = roofline(cost, row["device"])
     if bound is not None:
         row["roofline"] = bound
@@ -124,7 +122,7 @@ def main_bench(config: Config, clients: list[int], seeds: list[int], steps: int,
                       f"{peer_row['client_updates_per_s']:,.0f} updates/s on {peer_row['device']} "
                       f"(torch {peer_row['torch']}); K sequential agents run at this rate for every K")
         rows.append(peer_row)
-    models: dict = {}
+    costs: dict = {}  # per label: the model is compiled once, not per client count
     for k in clients:
         for s in seeds:
             for c in labels:
@@ -136,12 +134,9 @@ def main_bench(config: Config, clients: list[int], seeds: list[int], steps: int,
                                   f"{shard_row['client_updates_per_s']:,.0f} client-updates/s, "
                                   f"{shard_row['x_unsharded_time']:.3f}x the unsharded time")
                     rows.append(shard_row)
-                if c.label not in models:
-                    models[c.label] = _with_model(row, c)
-                row = {**row, **{f: models[c.label][f] for f in ("flops_per_update", "bytes_per_update")}}
-                if "roofline" in models[c.label]:
-                    row["roofline"] = models[c.label]["roofline"]
-                    row["roofline_fraction"] = row["client_updates_per_s"] / row["roofline"]["bound_updates_per_s"]
+                if c.label not in costs:
+                    costs[c.label] = update_cost(c, envs.make_env(c.task, c.env))
+                row = _with_model(row, costs[c.label])
                 if peer_row is not None:
                     row["x_sb3"] = row["client_updates_per_s"] / peer_row["client_updates_per_s"]
                 rows.append(row)

@@ -186,10 +186,10 @@ def plan_group(group: list[Cell], out_root: str | Path, *, force: bool = False, 
     env = make_env(config.task, config.env)  # raises TaskUnavailable before anything is written
     if len({c.config.env.obs_noise for c, _ in todo}) > 1:
         env = dataclasses.replace(env, noise_leaf=True)
-    if getattr(env.task, "host", False) and (checkpoint_every or resume):
+    host = getattr(env.task, "host", False)
+    if host and (checkpoint_every or resume):
         raise RunError(f"checkpoints: {config.task} is stepped on the host (gymnasium), whose environment state "
                        "cannot be saved; run it without --checkpoint-every/--resume")
-    host = getattr(env.task, "host", False)
     if host and (devices or 1) > 1:
         raise RunError(f"devices: {config.task} is stepped on the host (gymnasium) and cannot be sharded; "
                        "run it with --devices 1")
