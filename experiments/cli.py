@@ -23,6 +23,8 @@ def _run_control(p: argparse.ArgumentParser, out_default: str | None) -> None:
     p.add_argument("--checkpoint-every", type=_non_negative_int, default=0, metavar="ROUNDS",
                    help="save the whole round state every ROUNDS rounds (default 0: only on Ctrl-C)")
     p.add_argument("--tensorboard", action="store_true", help="also write TensorBoard event files (tensorboardX)")
+    p.add_argument("--compile-only", action="store_true",
+                   help="compile each program and print its compile time and device memory; run and write nothing")
     p.add_argument("--devices", type=_positive_int, default=None, metavar="N",
                    help="shard the clients over N devices (default: all of them when there are several)")
     p.add_argument("--coordinator", default=None, metavar="HOST:PORT",
@@ -208,7 +210,7 @@ def main(argv: list[str] | None = None) -> int:
     if command == "report":
         return _report(args["folder"], args["out"], args["iqm"], not args["no_plots"])
     control = {k: args.pop(k) for k in ("no_progress", "force", "resume", "checkpoint_every", "tensorboard", "devices",
-                                        "coordinator", "num_processes", "process_id")}
+                                        "coordinator", "num_processes", "process_id", "compile_only")}
     out, prog = args.pop("out"), f"fdrl {command}"
     try:
         if command == "run":
@@ -233,13 +235,16 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     # heavy imports only after the arguments are known to be good
     from envs import TaskUnavailable
-    from experiments.runner import Interrupted, RunError, run, run_cells
+    from experiments.runner import Cell, Interrupted, RunError, compile_groups, run, run_cells
 
     kw = dict(progress=not control["no_progress"], force=control["force"], resume=control["resume"],
               checkpoint_every=control["checkpoint_every"], tensorboard=control["tensorboard"],
               devices=control["devices"])
     try:
         _distributed(control["coordinator"], control["num_processes"], control["process_id"])
+        if control["compile_only"]:
+            compile_groups(cells or [Cell(name or "run", config)], control["devices"])
+            return 0
         if cells is None:
             run(config, out, name, **kw)
             return 0

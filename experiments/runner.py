@@ -435,6 +435,34 @@ def run_cells(cells: list[Cell], out_root: str | Path, compile_workers: int | No
     return summaries, errors
 
 
+def compile_groups(cells: list[Cell], devices: int | None = None, console: Console | None = None) -> list[dict]:
+    """Compile each group's chunk program, one at a time, and report its compile time and device memory;
+    nothing is run or written (`fdrl table/grid/run --compile-only`)."""
+    import tempfile
+
+    console = console or Console()
+    rows = []
+    with tempfile.TemporaryDirectory() as scratch:  # plan_group checks folders; none exist here
+        for group in group_cells(cells):
+            plan = plan_group(group, scratch, force=True, devices=devices, console=console)
+            t0 = time.perf_counter()
+            lowered = lower_plan(plan)
+            trace_s = time.perf_counter() - t0
+            compiled, compile_s = timed_compile(lowered)
+            mem = compiled.memory_analysis()
+            nbytes = None if mem is None else int(mem.argument_size_in_bytes + mem.output_size_in_bytes
+                                                   + mem.temp_size_in_bytes - mem.alias_size_in_bytes)
+            config = group[0].config
+            row = {"task": config.task, "label": config.label, "cells": [c.name for c in group],
+                   "runs": sum(c.config.seeds for c in group), "clients": config.clients, "trace_s": trace_s,
+                   "compile_s": compile_s, "device_bytes": nbytes, "device": jax.devices()[0].device_kind}
+            rows.append(row)
+            mb = "?" if nbytes is None else f"{nbytes / 1e6:.1f} MB"
+            console.print(f"{config.label:>12} {config.task:<14} {row['runs']} run(s) x {config.clients} clients: "
+                          f"trace {trace_s:.1f} s, compile {compile_s:.1f} s, device memory {mb}", soft_wrap=True)
+    return rows
+
+
 def run(config: Config, out_root: str | Path = "runs", name: str | None = None, console: Console | None = None,
         progress: bool = True, **kw) -> dict:
     """Validate and run one configuration (all seeds batched) into `out_root/name`; returns its summary."""

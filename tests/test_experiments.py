@@ -187,3 +187,18 @@ def test_bench_peer_missing_is_a_clear_error(capsys, monkeypatch):
     assert main(["bench", "--clients", "2", "--steps", "2", "--hidden", "8", "--batch-size", "4", "--peer", "1"]) == 2
     err = capsys.readouterr().err
     assert "fdrl bench: error:" in err and "bench extra" in err and "Traceback" not in err
+
+
+def test_compile_only_compiles_each_group_once_and_writes_nothing(tmp_path, capsys):
+    from experiments.runner import compile_groups
+
+    td3 = TD3Config(hidden=8, batch_size=4, warmup_steps=3)
+    base = small_config(td3=td3)
+    cells = [Cell("a", base), Cell("b", base.replace(seed=7)), Cell("c", small_config(method="QAvg", td3=td3))]
+    rows = compile_groups(cells)
+    assert [r["cells"] for r in rows] == [["a", "b"], ["c"]]  # seeds share a program; plain TD3 is another
+    assert [r["runs"] for r in rows] == [2 * base.seeds, base.seeds]
+    assert all(r["compile_s"] > 0 and r["device_bytes"] > 0 for r in rows)
+    out = tmp_path / "never"
+    assert main(["run", "--compile-only", "--rounds", "2", "--clients", "2", "--out", str(out)]) == 0
+    assert "compile" in capsys.readouterr().out and not out.exists()
