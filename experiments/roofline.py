@@ -2,16 +2,22 @@
 
 One client-update (experiments/bench.py) is one env step plus one critic update; every `policy_delay`
 steps also the actor update, the soft target updates and (AM) the auxiliary model's meta-gradient; every
-`topology_interval` steps (ST) drop/grow. Each piece is compiled on its own for ONE client and XLA's cost
-analysis gives its FLOPs and bytes accessed; the model is their schedule-weighted sum:
+`topology_interval` steps (ST) drop/grow. Each piece is costed on its own for ONE client; the model is the
+schedule-weighted sum:
 
     cost = env + act + critic + (actor + targets + aux) / policy_delay + drop_grow / topology_interval
 
-XLA counts every operation, not only the matmuls: masks, Adam, ReLUs, the TD target, the second-order
-terms of the meta-gradient. Its bytes are each fused kernel's operands and results, read from and written
-to device memory (no reuse across kernels): the traffic of the program as compiled, an upper bound on what
-a perfect fusion would move. `matmul_flops` counts the dense matmuls of plain TD3 by hand; the tests check
-XLA's count against it.
+FLOPs are XLA's cost analysis of the compiled piece: every operation, not only the matmuls (masks, Adam,
+ReLUs, the TD target, the second-order terms of the meta-gradient). `matmul_flops` counts the dense
+matmuls of plain TD3 by hand; the tests check XLA's count against it.
+
+Bytes are the piece's compulsory traffic, read off its jaxpr: every input that some operation reads
+(parameters, masks, optimizer moments, targets, the sampled batch) once, plus every output that is not an
+input passed through (what the piece writes back), once. A piece cannot run without moving these between
+device memory and the chip unless they stay in cache from the piece before; at large K the clients' state
+(MBs each) far exceeds the L2 cache, so this is a lower bound on HBM traffic there. XLA's own "bytes
+accessed" (every kernel's operands and results, no reuse) is kept as `kernel_bytes`: it is an upper bound
+on traffic, not a floor. On an H100 it gave bounds that the measured rates exceeded (issue 6).
 
 Roofline: a client update cannot take less than max(FLOPs / peak FLOP/s, bytes / peak bandwidth). Peaks
 are the vendor's dense figures: f32 matmuls run on TF32 tensor cores by default in JAX on these cards.
@@ -20,6 +26,8 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
+from jax.extend import core as jax_core
 
 from envs.dynamic import DynamicEnv
 from fdrl_jax.auxiliary import update_aux
@@ -43,11 +51,30 @@ def card_peaks(device_kind: str) -> tuple[float, float] | None:
     return None
 
 
+def _nbytes(var) -> int:
+    aval = var.aval
+    try:
+        itemsize = np.dtype(aval.dtype).itemsize
+    except TypeError:  # PRNG key arrays: their raw uint32 words
+        itemsize = 8
+    return int(np.prod(aval.shape, dtype=np.int64)) * itemsize
+
+
+def traffic(fn, *args) -> int:
+    """Compulsory bytes of `fn(*args)`: inputs read by some operation, plus outputs not passed through."""
+    jaxpr = jax.make_jaxpr(fn)(*args).jaxpr
+    read = {id(v): v for eqn in jaxpr.eqns for v in eqn.invars if isinstance(v, jax_core.Var)}
+    inputs = {id(v) for v in (*jaxpr.invars, *jaxpr.constvars)}
+    written = {id(v): v for v in jaxpr.outvars if isinstance(v, jax_core.Var) and id(v) not in inputs}
+    return sum(_nbytes(v) for i, v in read.items() if i in inputs) + sum(_nbytes(v) for v in written.values())
+
+
 def _cost(fn, *args) -> dict[str, float]:
     analysis = jax.jit(fn).lower(*args).compile().cost_analysis()
     if isinstance(analysis, (list, tuple)):  # older jax: one dict per computation
         analysis = analysis[0]
-    return {"flops": float(analysis.get("flops", 0.0)), "bytes": float(analysis.get("bytes accessed", 0.0))}
+    return {"flops": float(analysis.get("flops", 0.0)), "bytes": float(traffic(fn, *args)),
+            "kernel_bytes": float(analysis.get("bytes accessed", 0.0))}
 
 
 def update_cost(config: Config, env: DynamicEnv) -> dict:
@@ -75,7 +102,7 @@ def update_cost(config: Config, env: DynamicEnv) -> dict:
     if config.st and config.sparse.sparsity > 0 and config.sparse.drop_fraction > 0:
         pieces["drop_grow"] = _cost(lambda a: drop_grow_agent(a, key, jnp.float32(0.1)), agent)
         weights["drop_grow"] = 1 / config.sparse.topology_interval
-    total = {m: sum(weights[p] * pieces[p][m] for p in pieces) for m in ("flops", "bytes")}
+    total = {m: sum(weights[p] * pieces[p][m] for p in pieces) for m in ("flops", "bytes", "kernel_bytes")}
     return {"pieces": pieces, "weights": weights, **total}
 
 

@@ -168,9 +168,22 @@ def test_flop_model_matches_hand_count_and_roofline_bound():
     w = cost["weights"]
     assert w["actor"] == 0.5 and w["drop_grow"] == 1 / config.sparse.topology_interval
     assert cost["flops"] == pytest.approx(sum(w[p] * cost["pieces"][p]["flops"] for p in cost["pieces"]))
+    # compulsory traffic is a floor under XLA's per-kernel operand bytes, piece by piece
+    assert all(0 < v["bytes"] < v["kernel_bytes"] for p, v in cost["pieces"].items() if p != "env")
     bound = roofline({"flops": 1e9, "bytes": 1e8}, "NVIDIA H100 80GB HBM3")
     assert bound["limited_by"] == "memory" and bound["bound_updates_per_s"] == pytest.approx(3.35e12 / 1e8)
     assert roofline(cost, "cpu") is None
+
+
+def test_traffic_counts_inputs_read_and_outputs_written_once():
+    import jax.numpy as jnp
+    from experiments.roofline import traffic
+
+    x, y, unused = jnp.ones(100), jnp.ones(50), jnp.ones(1000)
+    # x read once (used twice), y passed through (neither read nor written), unused never read;
+    # two outputs written: 100 + 1 floats
+    assert traffic(lambda x, y, u: (x * 2, y, jnp.sum(x)), x, y, unused) == (100 + 100 + 1) * 4
+    assert traffic(lambda x, y, u: (x, y), x, y, unused) == 0
 
 
 def test_bench_peer_missing_is_a_clear_error(capsys, monkeypatch):
