@@ -17,7 +17,7 @@ input passed through (what the piece writes back), once. A piece cannot run with
 device memory and the chip unless they stay in cache from the piece before; at large K the clients' state
 (MBs each) far exceeds the L2 cache, so this is a lower bound on HBM traffic there. XLA's own "bytes
 accessed" (every kernel's operands and results, no reuse) is kept as `kernel_bytes`: it is an upper bound
-on traffic, not a floor. On an H100 it gave bounds that the measured rates exceeded (issue 6).
+on traffic, not a floor: on an H100, measured rates exceeded the bound it gave.
 
 Roofline: a client update cannot take less than max(FLOPs / peak FLOP/s, bytes / peak bandwidth). Peaks
 are the vendor's dense figures: f32 matmuls run on TF32 tensor cores by default in JAX on these cards.
