@@ -29,6 +29,7 @@ def test_1_2_4_8_devices_match_one_device_for_fedavg_and_distillation():
         # the mean over clients sums in another order once split: equal to float32 rounding, not bit for bit
         assert r["worst_rel"] < 1e-5, (name, r)
         assert r["all_reduce"] == (devices > 1), (name, r)  # aggregation became a cross-device reduction
+        assert r["clients_share"] == pytest.approx(1 / devices), (name, r)  # per-device memory 1/devices
     assert result["Ours+QAvg/1"]["bit_equal"] and result["FRD/1"]["bit_equal"]
 
 
