@@ -22,8 +22,6 @@ import jax
 import jax.numpy as jnp
 
 import envs
-from jax.sharding import NamedSharding, PartitionSpec as P
-
 from fdrl_jax import sharding
 from fdrl_jax.communication import tree_bytes
 from fdrl_jax.config import Config, validate
@@ -62,10 +60,10 @@ def bench_updates(config: Config, clients: int, seeds: int = 1, steps: int = 100
     if devices is not None:
         mesh = sharding.client_mesh(devices)
         sharding.check_clients(clients, mesh)
-        split = jax.tree.map(lambda _: NamedSharding(mesh, P(None, sharding.CLIENTS)), state)
+        split = jax.tree.map(lambda _: sharding.client_sharding(mesh), state)
         state = jax.device_put(state, split)
         jitted = jax.jit(local, donate_argnums=0, in_shardings=(split,),
-                         out_shardings=(split, NamedSharding(mesh, P(None, sharding.CLIENTS))))
+                         out_shardings=(split, sharding.client_sharding(mesh)))
     t0 = time.perf_counter()
     compiled = jitted.lower(state).compile()
     compile_s = time.perf_counter() - t0

@@ -42,18 +42,20 @@ def check_clients(clients: int, mesh: Mesh) -> None:
                             f"of {n} or --devices with a divisor of {clients}")
 
 
+def client_sharding(mesh: Mesh, runs_axis: bool = True) -> NamedSharding:
+    """An array's clients axis split over the mesh: axis 1 under a leading runs axis, else axis 0."""
+    return NamedSharding(mesh, P(None, CLIENTS) if runs_axis else P(CLIENTS))
+
+
 def fed_shardings(state: Any, mesh: Mesh, runs_axis: bool = True) -> Any:
-    """Shardings for a FedState (or its abstract shape): clients leaves split on the clients axis (axis 1
-    under a leading runs axis, else axis 0); server and keys replicated."""
-    clients_spec = P(None, CLIENTS) if runs_axis else P(CLIENTS)
-    split, whole = NamedSharding(mesh, clients_spec), NamedSharding(mesh, P())
+    """Shardings for a FedState (or its abstract shape): clients leaves split on the clients axis;
+    server and keys replicated."""
+    split, whole = client_sharding(mesh, runs_axis), NamedSharding(mesh, P())
     return type(state)(
         clients=jax.tree.map(lambda _: split, state.clients),
         server=jax.tree.map(lambda _: whole, state.server),
         key=whole,
     )
-
-
 
 
 def jit_sharded(chunk_fn, init_fn, init_args: tuple, mesh: Mesh | None):
