@@ -102,9 +102,11 @@ def _with_model(row: dict, cost: dict) -> dict:
 
 
 def main_bench(config: Config, clients: list[int], seeds: list[int], steps: int, repeats: int, plain: bool,
-               out: str | None, peer: int = 0, peer_steps: int = 1000, devices: list[int] | None = None) -> list[dict]:
+               out: str | None, peer: int = 0, peer_steps: int = 1000, devices: list[int] | None = None,
+               pieces: list[int] | None = None) -> list[dict]:
     """Every (K, seeds) of `config`, plain TD3 beside it (`plain`), and stable-baselines3's TD3 with `peer`
-    agents timed one after another (0: no peer). Rows go to `out` as they come; a table is printed last."""
+    agents timed one after another (0: no peer); `pieces`: the client counts at which each piece of
+    `config`'s update is also timed alone (experiments/profile.py). Rows go to `out` as they come; a table is printed last."""
     from rich.console import Console
 
     console = Console(width=160)
@@ -143,6 +145,11 @@ def main_bench(config: Config, clients: list[int], seeds: list[int], steps: int,
                               f"{row['client_updates_per_s']:12,.0f} client-updates/s (spread {row['spread']:.1%})  "
                               f"compile {row['compile_s']:.1f} s  per client: buffer {mem['buffer'] / 1e6:.1f} MB, "
                               f"params {mem['params'] / 1e6:.2f} MB, optimizer {mem['optimizer'] / 1e6:.2f} MB")
+                if k in (pieces or []) and c is config and s == seeds[0]:
+                    from experiments.profile import profile_pieces, profile_table
+
+                    row["profile"] = profile_pieces(c, envs.make_env(c.task, c.env), k, cost=costs[c.label])
+                    console.print(profile_table(row["profile"], row["median_s"] / steps))
                 if out:
                     Path(out).write_text(json.dumps(rows, indent=2))
             if plain:

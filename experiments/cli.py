@@ -107,6 +107,9 @@ def _parser() -> OneLineParser:
     learner.add_argument("--peer-steps", type=_positive_ints, default="1000", help="timed steps per SB3 agent")
     learner.add_argument("--devices", type=_positive_ints, default=None,
                          help="comma list: also time the sharded code path over that many devices")
+    learner.add_argument("--pieces", type=_positive_ints, default=None, metavar="K",
+                         help="comma list of client counts at which to also time each piece of the update "
+                         "alone: where the time goes (experiments/profile.py)")
     learner.add_argument("--out", default=None, help="JSON file for the rows")
     bench = sub.add_parser(
         "bench-envs",
@@ -202,7 +205,8 @@ def main(argv: list[str] | None = None) -> int:
 
         try:
             main_bench(config, args["clients"], args["seeds"], args["steps"][0], args["repeats"][0], args["plain"],
-                       args["out"], args["peer"], args["peer_steps"][0], args["devices"])
+                       args["out"], args["peer"], args["peer_steps"][0], args["devices"],
+                       args["pieces"])
         except (TaskUnavailable, PeerUnavailable, ShardingError) as err:
             sys.stderr.write(f"fdrl bench: error: {err}\n")
             return 2

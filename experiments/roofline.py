@@ -70,38 +70,54 @@ def traffic(fn, *args) -> int:
 
 
 def _cost(fn, *args) -> dict[str, float]:
-    analysis = jax.jit(fn).lower(*args).compile().cost_analysis()
+    # donated, as in the round: state that a piece leaves alone is not copied, so not counted as traffic
+    analysis = jax.jit(fn, donate_argnums=tuple(range(len(args)))).lower(*args).compile().cost_analysis()
     if isinstance(analysis, (list, tuple)):  # older jax: one dict per computation
         analysis = analysis[0]
     return {"flops": float(analysis.get("flops", 0.0)), "bytes": float(traffic(fn, *args)),
             "kernel_bytes": float(analysis.get("bytes accessed", 0.0))}
 
 
-def update_cost(config: Config, env: DynamicEnv) -> dict:
-    """FLOPs and bytes of one client-update of `config` (per piece and in total, schedule-weighted)."""
+def update_pieces(config: Config, env: DynamicEnv) -> dict[str, tuple]:
+    """Each piece of one client-update of `config` as (step, carry, weight): `step(carry) -> carry` is the
+    piece for ONE client, and `weight` how often it runs per client-update (its schedule)."""
     td3 = make_td3(config, env.obs_dim, env.act_dim, env.max_action)
     key = jax.random.key(0)
     agent = init_agent(td3, key, key)
     b = config.td3.batch_size
-    batch = Batch(jnp.ones((b, env.obs_dim)), jnp.zeros((b, env.act_dim)), jnp.zeros(b), jnp.ones((b, env.obs_dim)),
-                  jnp.zeros(b))
+    # a batch of real-looking values: zeros can hide work (and run faster) on some kernels
+    k_obs, k_act, k_next = jax.random.split(jax.random.key(1), 3)
+    batch = Batch(jax.random.normal(k_obs, (b, env.obs_dim)), jax.random.uniform(k_act, (b, env.act_dim), minval=-1),
+                  jnp.ones(b), jax.random.normal(k_next, (b, env.obs_dim)), jnp.zeros(b))
     centre = env.sample_centre(key)
     state = env.reset(key, centre)
+    delay = 1 / config.td3.policy_delay
+
+    def act(carry):  # the action feeds back into the observation so that the loop cannot hoist it
+        a, obs = carry
+        action, _ = td3.actor.apply(a.actor.variables, obs)
+        return a, obs + 1e-6 * jnp.sum(action)
+
     pieces = {
-        "env": _cost(lambda s, a: env.step(key, s, a, centre), state, jnp.zeros(env.act_dim)),
-        "act": _cost(lambda a, o: td3.actor.apply(a.actor.variables, o), agent, state.obs),
-        "critic": _cost(lambda a, bt: update_critic(td3, a, bt, key), agent, batch),
-        "actor": _cost(lambda a, bt: update_actor(td3, a, bt), agent, batch),
-        "targets": _cost(lambda a: update_targets(td3, a), agent),
+        "env": (lambda s: env.step(key, s, jnp.zeros(env.act_dim), centre)[0], state, 1.0),
+        "act": (act, (agent, state.obs), 1.0),
+        "critic": (lambda a: update_critic(td3, a, batch, key)[0], agent, 1.0),
+        "actor": (lambda a: update_actor(td3, a, batch)[0], agent, delay),
+        "targets": (lambda a: update_targets(td3, a), agent, delay),
     }
-    weights = {"env": 1.0, "act": 1.0, "critic": 1.0, "actor": 1 / config.td3.policy_delay,
-               "targets": 1 / config.td3.policy_delay}
     if config.am:
-        pieces["aux"] = _cost(lambda a, bt: update_aux(td3, a, bt, bt, key), agent, batch)
-        weights["aux"] = 1 / config.td3.policy_delay
+        pieces["aux"] = (lambda a: update_aux(td3, a, batch, batch, key)[0], agent, delay)
     if config.st and config.sparse.sparsity > 0 and config.sparse.drop_fraction > 0:
-        pieces["drop_grow"] = _cost(lambda a: drop_grow_agent(a, key, jnp.float32(0.1)), agent)
-        weights["drop_grow"] = 1 / config.sparse.topology_interval
+        pieces["drop_grow"] = (lambda a: drop_grow_agent(a, key, jnp.float32(0.1)), agent,
+                               1 / config.sparse.topology_interval)
+    return pieces
+
+
+def update_cost(config: Config, env: DynamicEnv) -> dict:
+    """FLOPs and bytes of one client-update of `config` (per piece and in total, schedule-weighted)."""
+    parts = update_pieces(config, env)
+    pieces = {name: _cost(step, carry) for name, (step, carry, _) in parts.items()}
+    weights = {name: weight for name, (_, _, weight) in parts.items()}
     total = {m: sum(weights[p] * pieces[p][m] for p in pieces) for m in ("flops", "bytes", "kernel_bytes")}
     return {"pieces": pieces, "weights": weights, **total}
 

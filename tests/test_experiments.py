@@ -175,6 +175,29 @@ def test_flop_model_matches_hand_count_and_roofline_bound():
     assert roofline(cost, "cpu") is None
 
 
+def test_profile_times_every_piece_of_the_model_and_each_piece_does_its_work():
+    import jax
+    import numpy as np
+    from experiments.profile import profile_pieces, profile_table
+    from experiments.roofline import update_pieces
+
+    config = small_config(method="Ours+QAvg", td3=TD3Config(hidden=16, batch_size=8, warmup_steps=3))
+    env = envs.make_env("pendulum", config.env)
+    pieces = update_pieces(config, env)
+    assert set(pieces) == {"env", "act", "critic", "actor", "targets", "aux", "drop_grow"}
+    changed = lambda a, b: any(not np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+    for name in ("critic", "actor", "aux", "targets"):  # a piece that returned its carry unchanged would time nothing
+        step, agent, _ = pieces[name]
+        net = {"critic": "critic", "actor": "actor", "aux": "aux", "targets": "actor_target"}[name]
+        assert changed(getattr(agent, net), getattr(step(agent), net)), name
+    prof = profile_pieces(config, env, clients=2, iters=2, repeats=1)
+    rows = prof["pieces"]
+    assert set(rows) == set(pieces) and all(r["s_per_call"] > 0 for r in rows.values())
+    assert rows["actor"]["weighted_s"] == pytest.approx(0.5 * rows["actor"]["s_per_call"])
+    assert prof["sum_s_per_step"] == pytest.approx(sum(r["weighted_s"] for r in rows.values()))
+    assert profile_table(prof, 2 * prof["sum_s_per_step"]).row_count == len(rows) + 2
+
+
 def test_traffic_counts_inputs_read_and_outputs_written_once():
     import jax.numpy as jnp
     from experiments.roofline import traffic

@@ -1,0 +1,39 @@
+#!/usr/bin/env bash
+# The learner benchmarks of BENCHMARKS.md in one call on a GPU machine, from the repository root:
+#   bash benchmarks/gpu.sh [OUTDIR]
+# Each step has its own time limit (seconds, env vars below) so that a slow one cannot starve the rest;
+# every row is written to OUTDIR as it comes (fdrl bench --out), and a short summary is printed last.
+# Where fdrl is not installed (a bare machine with jax preinstalled), set FDRL="python3 -m experiments.cli"
+# with the repository on PYTHONPATH.
+set -uo pipefail
+out=${1:-bench-out}
+mkdir -p "$out"
+fdrl=${FDRL:-fdrl}
+export PYTHONUNBUFFERED=1
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader 2>/dev/null || true
+
+step() {  # step NAME LIMIT ARGS...: one fdrl bench call, its log in OUTDIR/NAME.log
+  local name=$1 limit=$2
+  shift 2
+  echo "== $name (limit ${limit} s): fdrl $*"
+  timeout -k 10 "$limit" $fdrl "$@" --out "$out/$name.json" 2>&1 | grep -v -e "^Failed to import" -e "settotalmass" \
+    -e "warnings.warn" -e "UserWarning" | tee "$out/$name.log" | grep -E "client-updates/s|ST \+ AM|SB3|error"
+  echo "   rc ${PIPESTATUS[0]}"
+}
+
+# halfcheetah (MJX, Brax's solver): the full method at K = 5, 50, 500 beside SB3 on the same task
+step halfcheetah "${LIMIT_HALFCHEETAH:-200}" bench --task halfcheetah --clients 5,50,500 --steps 50 --repeats 3 --peer 1
+# Pendulum at the largest K, beside plain TD3 and SB3, with the piece-by-piece profile at K = 500
+step pendulum "${LIMIT_PENDULUM:-200}" bench --task pendulum --clients 500,2000 --steps 100 --repeats 3 --plain \
+  --peer 1 --pieces 500
+# halfcheetah with the fast solver, one run and a table's 5 seeds batched (the schedule's projection)
+step halfcheetah-fast "${LIMIT_FAST:-120}" bench --task halfcheetah --solver fast --clients 5 --seeds 1,5 --steps 50 \
+  --repeats 3
+
+echo "== summary"
+table() { grep -E "│|┃" | sed 's/[│┃]/|/g' | tr -s ' '; }
+for f in "$out"/*.log; do
+  echo "-- $(basename "$f" .log)"
+  sed -n '/piece by piece/,/full step/p' "$f" | table
+  sed -n '/client-updates\/s on/,$p' "$f" | table
+done

@@ -1,0 +1,73 @@
+"""`fdrl bench --pieces`: where a client-update's time goes, piece by piece, on the device.
+
+Each piece of the roofline model (experiments/roofline.py: env step, acting, critic update, actor update,
+target update, AM's meta-gradient, drop/grow) is timed on its own: vmapped over K clients, each with its
+own state, looped `iters` times in one jitted call with its carry donated, as the round does. The
+schedule-weighted sum of the pieces is set beside the measured full step; the difference is what the
+pieces leave out (replay sampling, the schedule's conditionals, key splitting, metrics) plus the fusion
+the full step gains or loses across piece boundaries. Each piece also gets its achieved bandwidth under
+both byte counts (compulsory and XLA's kernel operands), so a piece far under the card's bandwidth on
+both is bound by something else (launches, latency, the solver's while loops).
+"""
+from __future__ import annotations
+
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+
+from envs.dynamic import DynamicEnv
+from fdrl_jax.config import Config
+from experiments.roofline import update_cost, update_pieces
+
+
+def _time(step, carry, clients: int, iters: int, repeats: int) -> float:
+    """Median seconds of one iteration of `step` over `clients` clients."""
+    batched = jax.tree.map(lambda x: jnp.broadcast_to(x, (clients, *x.shape)).copy(), carry)
+    loop = jax.jit(lambda c: jax.lax.fori_loop(0, iters, lambda _, c: jax.vmap(step)(c), c), donate_argnums=0)
+    compiled = loop.lower(batched).compile()
+    batched = jax.block_until_ready(compiled(batched))  # warm-up
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        batched = jax.block_until_ready(compiled(batched))
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times) / iters
+
+
+def profile_pieces(config: Config, env: DynamicEnv, clients: int, iters: int = 20, repeats: int = 3,
+                   cost: dict | None = None) -> dict:
+    """Per piece: seconds per call over `clients` clients, its weight, and the bytes and FLOPs of one call.
+    `cost`: `update_cost(config, env)` where the caller has it already."""
+    cost = update_cost(config, env) if cost is None else cost
+    rows = {}
+    for name, (step, carry, weight) in update_pieces(config, env).items():
+        seconds = _time(step, carry, clients, iters, repeats)
+        piece = cost["pieces"][name]
+        rows[name] = {"weight": weight, "s_per_call": seconds, "weighted_s": weight * seconds,
+                      "compulsory_GB_s": clients * piece["bytes"] / seconds / 1e9,
+                      "kernel_GB_s": clients * piece["kernel_bytes"] / seconds / 1e9,
+                      "TFLOP_s": clients * piece["flops"] / seconds / 1e12}
+    return {"task": config.task, "label": config.label, "clients": clients, "pieces": rows,
+            "sum_s_per_step": sum(r["weighted_s"] for r in rows.values()), "device": jax.devices()[0].device_kind}
+
+
+def profile_table(profile: dict, measured_s_per_step: float | None):
+    from rich.table import Table
+
+    total = profile["sum_s_per_step"]
+    table = Table(title=f"{profile['label']} {profile['task']} K={profile['clients']}: time per local step, "
+                        f"piece by piece, on {profile['device']}")
+    for col in ("piece", "runs per step", "ms per call", "ms per step", "share", "GB/s compulsory", "GB/s kernel",
+                "TFLOP/s"):
+        table.add_column(col, justify="right")
+    for name, r in profile["pieces"].items():
+        table.add_row(name, f"{r['weight']:g}", f"{1e3 * r['s_per_call']:.3f}", f"{1e3 * r['weighted_s']:.3f}",
+                      f"{r['weighted_s'] / total:.0%}", f"{r['compulsory_GB_s']:,.0f}", f"{r['kernel_GB_s']:,.0f}",
+                      f"{r['TFLOP_s']:.1f}")
+    table.add_row("sum of pieces", "", "", f"{1e3 * total:.3f}", "100%", "", "", "")
+    if measured_s_per_step is not None:
+        table.add_row("full step (measured)", "", "", f"{1e3 * measured_s_per_step:.3f}",
+                      f"{measured_s_per_step / total:.0%}", "", "", "")
+    return table
