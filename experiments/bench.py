@@ -106,7 +106,8 @@ def main_bench(config: Config, clients: list[int], seeds: list[int], steps: int,
                pieces: list[int] | None = None) -> list[dict]:
     """Every (K, seeds) of `config`, plain TD3 beside it (`plain`), and stable-baselines3's TD3 with `peer`
     agents timed one after another (0: no peer); `pieces`: the client counts at which each piece of
-    `config`'s update is also timed alone (experiments/profile.py). Rows go to `out` as they come; a table is printed last."""
+    `config`'s update is also timed alone (experiments/profile.py). Rows go to `out` as they come; a
+    table is printed last."""
     from rich.console import Console
 
     console = Console(width=160)

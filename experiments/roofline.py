@@ -98,15 +98,18 @@ def update_pieces(config: Config, env: DynamicEnv) -> dict[str, tuple]:
         action, _ = td3.actor.apply(a.actor.variables, obs)
         return a, obs + 1e-6 * jnp.sum(action)
 
+    def learner(update):  # the batch rides in the carry: each client learns from its own, as in the round
+        return lambda carry: (update(*carry), carry[1])
+
     pieces = {
         "env": (lambda s: env.step(key, s, jnp.zeros(env.act_dim), centre)[0], state, 1.0),
         "act": (act, (agent, state.obs), 1.0),
-        "critic": (lambda a: update_critic(td3, a, batch, key)[0], agent, 1.0),
-        "actor": (lambda a: update_actor(td3, a, batch)[0], agent, delay),
+        "critic": (learner(lambda a, bt: update_critic(td3, a, bt, key)[0]), (agent, batch), 1.0),
+        "actor": (learner(lambda a, bt: update_actor(td3, a, bt)[0]), (agent, batch), delay),
         "targets": (lambda a: update_targets(td3, a), agent, delay),
     }
     if config.am:
-        pieces["aux"] = (lambda a: update_aux(td3, a, batch, batch, key)[0], agent, delay)
+        pieces["aux"] = (learner(lambda a, bt: update_aux(td3, a, bt, bt, key)[0]), (agent, batch), delay)
     if config.st and config.sparse.sparsity > 0 and config.sparse.drop_fraction > 0:
         pieces["drop_grow"] = (lambda a: drop_grow_agent(a, key, jnp.float32(0.1)), agent,
                                1 / config.sparse.topology_interval)

@@ -187,9 +187,10 @@ def test_profile_times_every_piece_of_the_model_and_each_piece_does_its_work():
     assert set(pieces) == {"env", "act", "critic", "actor", "targets", "aux", "drop_grow"}
     changed = lambda a, b: any(not np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
     for name in ("critic", "actor", "aux", "targets"):  # a piece that returned its carry unchanged would time nothing
-        step, agent, _ = pieces[name]
+        step, carry, _ = pieces[name]
         net = {"critic": "critic", "actor": "actor", "aux": "aux", "targets": "actor_target"}[name]
-        assert changed(getattr(agent, net), getattr(step(agent), net)), name
+        before, after = (carry, step(carry)) if name == "targets" else (carry[0], step(carry)[0])
+        assert changed(getattr(before, net), getattr(after, net)), name
     prof = profile_pieces(config, env, clients=2, iters=2, repeats=1)
     rows = prof["pieces"]
     assert set(rows) == set(pieces) and all(r["s_per_call"] > 0 for r in rows.values())
