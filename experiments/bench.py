@@ -14,7 +14,6 @@ from the state pytree; peak device memory where the backend reports it (GPUs).
 from __future__ import annotations
 
 import json
-import statistics
 import time
 from pathlib import Path
 
@@ -29,6 +28,7 @@ from fdrl_jax.replay import replay_bytes
 from fdrl_jax.round import make_federation
 from fdrl_jax.strategies import make_strategy
 from experiments.roofline import roofline, update_cost
+from experiments.timing import median_spread, timed_calls
 
 
 def client_bytes(client) -> dict[str, int]:
@@ -67,15 +67,14 @@ def bench_updates(config: Config, clients: int, seeds: int = 1, steps: int = 100
     t0 = time.perf_counter()
     compiled = jitted.lower(state).compile()
     compile_s = time.perf_counter() - t0
-    state, loss = compiled(state)
-    jax.block_until_ready(loss)
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
+    loss = None
+
+    def call():  # the donated state is threaded from call to call
+        nonlocal state, loss
         state, loss = compiled(state)
-        jax.block_until_ready(loss)
-        times.append(time.perf_counter() - t0)
-    median = statistics.median(times)
+        return loss
+
+    median, spread = median_spread(timed_calls(call, repeats))
     updates = clients * seeds * steps
     stats = jax.devices()[0].memory_stats() or {}
     per_client = client_bytes(jax.tree.map(lambda x: x[0, 0], state))
@@ -83,7 +82,7 @@ def bench_updates(config: Config, clients: int, seeds: int = 1, steps: int = 100
         "task": config.task, "label": config.label, "clients": clients, "seeds": seeds, "steps": steps,
         "devices": devices,
         "hidden": config.td3.hidden, "batch_size": config.td3.batch_size,
-        "compile_s": compile_s, "median_s": median, "spread": (max(times) - min(times)) / median,
+        "compile_s": compile_s, "median_s": median, "spread": spread,
         "client_updates_per_s": updates / median,
         "bytes_per_client": per_client, "peak_device_bytes": stats.get("peak_bytes_in_use"),
         "device": jax.devices()[0].device_kind, "jax": jax.__version__,

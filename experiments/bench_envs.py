@@ -8,8 +8,8 @@ figure is the median of `repeats` timed calls after one warm-up call, the device
 """
 from __future__ import annotations
 
+import itertools
 import json
-import statistics
 import time
 from pathlib import Path
 
@@ -18,6 +18,7 @@ import jax.numpy as jnp
 
 import envs
 from fdrl_jax.config import EnvConfig
+from experiments.timing import median_spread, timed_calls
 
 
 def make_stepper(env: envs.DynamicEnv, batch: int, steps: int):
@@ -45,20 +46,15 @@ def bench_env(task: str, batch: int, steps: int, repeats: int = 5, env_config: E
     t0 = time.perf_counter()
     compiled = run.lower(jax.random.key(0)).compile()
     compile_s = time.perf_counter() - t0
-    compiled(jax.random.key(1)).block_until_ready()  # warm-up
-    times = []
-    for r in range(repeats):
-        t0 = time.perf_counter()
-        compiled(jax.random.key(2 + r)).block_until_ready()
-        times.append(time.perf_counter() - t0)
-    median = statistics.median(times)
+    keys = itertools.count(1)  # a fresh key per call: the warm-up's 1, then 2, 3, ...
+    median, spread = median_spread(timed_calls(lambda: compiled(jax.random.key(next(keys))), repeats))
     return {
         "task": task, "solver": (env_config or EnvConfig()).solver,
         "batch": batch,
         "steps": steps,
         "compile_s": compile_s,
         "median_s": median,
-        "spread": (max(times) - min(times)) / median,
+        "spread": spread,
         "env_steps_per_s": batch * steps / median,
         "step_ms": 1e3 * median / steps,
         "device": jax.devices()[0].device_kind,

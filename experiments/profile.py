@@ -11,15 +11,13 @@ both is bound by something else (launches, latency, the solver's while loops).
 """
 from __future__ import annotations
 
-import statistics
-import time
-
 import jax
 import jax.numpy as jnp
 
 from envs.dynamic import DynamicEnv
 from fdrl_jax.config import Config
 from experiments.roofline import update_cost, update_pieces
+from experiments.timing import median_spread, timed_calls
 
 
 def _time(step, carry, clients: int, iters: int, repeats: int) -> float:
@@ -27,13 +25,13 @@ def _time(step, carry, clients: int, iters: int, repeats: int) -> float:
     batched = jax.tree.map(lambda x: jnp.broadcast_to(x, (clients, *x.shape)).copy(), carry)
     loop = jax.jit(lambda c: jax.lax.fori_loop(0, iters, lambda _, c: jax.vmap(step)(c), c), donate_argnums=0)
     compiled = loop.lower(batched).compile()
-    batched = jax.block_until_ready(compiled(batched))  # warm-up
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        batched = jax.block_until_ready(compiled(batched))
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times) / iters
+
+    def call():  # the donated carry is threaded from call to call
+        nonlocal batched
+        batched = compiled(batched)
+        return batched
+
+    return median_spread(timed_calls(call, repeats))[0] / iters
 
 
 def profile_pieces(config: Config, env: DynamicEnv, clients: int, iters: int = 20, repeats: int = 3,
