@@ -247,8 +247,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         _distributed(control["coordinator"], control["num_processes"], control["process_id"])
         if control["compile_only"]:
-            compile_groups(cells or [Cell(name or "run", config)], control["devices"])
-            return 0
+            _, errors = compile_groups(cells or [Cell(name or "run", config)], control["devices"])
+            return max((e.code for e in errors), default=0)
         if cells is None:
             run(config, out, name, **kw)
             return 0

@@ -29,6 +29,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, Ti
 import fdrl_jax
 from envs import make_env
 from fdrl_jax import sharding, sparse
+from fdrl_jax.communication import tree_bytes
 from fdrl_jax.config import Config, local_steps, validate
 from fdrl_jax.replay import replay_bytes
 from fdrl_jax.round import make_chunk_fn, make_federation
@@ -158,6 +159,53 @@ class Plan(NamedTuple):
     init_args: tuple  # (keys,) or (keys, psi): the runs' keys and noise levels
     init: Any  # the jitted init of every run (placed on the mesh when sharded)
     shardings: Any  # the state's NamedShardings, or None on one device
+    state_bytes: int  # the round state of every run to do, summed over the devices
+
+
+# The share of a device's memory that a group's round state may take; the rest is left to the chunk's
+# temporaries (a step's batches and activations, the round's aggregate) and to XLA.
+STATE_SHARE = 0.85
+
+
+def memory_budget(devices: int) -> int | None:
+    """Bytes of round state that `devices` devices can hold: STATE_SHARE of what the backend lets the
+    process allocate (on CPU, of the host's physical memory); None where neither is known."""
+    try:
+        limit = (jax.local_devices()[0].memory_stats() or {}).get("bytes_limit")
+    except jax.errors.JaxRuntimeError:  # a backend without memory statistics
+        limit = None
+    if limit is None and jax.default_backend() == "cpu":
+        try:
+            limit = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+        except (ValueError, OSError, AttributeError):
+            return None
+        devices = 1  # CPU devices share the host's memory
+    return None if limit is None else int(STATE_SHARE * limit * devices)
+
+
+def split_to_fit(plan: Plan, budget: int) -> list[list[Cell]]:
+    """The cells still to run of `plan`, packed in order into groups whose round state fits `budget`
+    bytes; a cell is never split (its seeds share one run folder). Raises RunError for a cell that does
+    not fit alone, naming what would make it fit."""
+    runs = [c.config.seeds for c, _ in plan.todo]
+    per_run = plan.state_bytes / sum(runs)
+    groups: list[list[Cell]] = [[]]
+    used = 0.0
+    for (cell, _), n in zip(plan.todo, runs):
+        need = n * per_run
+        if need > budget:
+            t = cell.config.td3
+            raise RunError(
+                f"{cell.name}: its {n} run(s) x {cell.config.clients} clients need {need / 1e9:.1f} GB of round "
+                f"state (replay buffers of {t.buffer_size:,} transitions in {t.buffer_dtype}), more than the "
+                f"{budget / 1e9:.1f} GB this device can hold; lower --td3.buffer-size, use --td3.buffer-dtype "
+                "bfloat16, run fewer --seeds, or shard the clients over more devices (--devices)")
+        if groups[-1] and used + need > budget:
+            groups.append([])
+            used = 0.0
+        groups[-1].append(cell)
+        used += need
+    return groups
 
 
 def plan_group(group: list[Cell], out_root: str | Path, *, force: bool = False, resume: bool = False,
@@ -213,7 +261,29 @@ def plan_group(group: list[Cell], out_root: str | Path, *, force: bool = False, 
                                                   for c, _ in todo])),)
     chunk, init, shardings = sharding.jit_sharded(make_chunk_fn(fed.round, chunk_rounds, config.rounds),
                                                   jax.vmap(fed.init), init_args, mesh)
-    return Plan(group, todo, env, strategy, fed, chunk, init_args, init, shardings)
+    state_bytes = tree_bytes(jax.eval_shape(jax.vmap(fed.init), *init_args))
+    return Plan(group, todo, env, strategy, fed, chunk, init_args, init, shardings, state_bytes)
+
+
+def plan_to_fit(group: list[Cell], out_root: str | Path, console: Console,
+                **kw) -> list[tuple[list[Cell], Plan | None]]:
+    """`plan_group`, and where the group's round state does not fit the devices' memory, one plan per
+    sub-group that does (`split_to_fit`), each compiled and run on its own."""
+    plan = plan_group(group, out_root, console=console, **kw)
+    if plan is None:
+        return [(group, None)]
+    n_devices = 1 if plan.shardings is None else jax.tree.leaves(plan.shardings)[0].mesh.size
+    budget = memory_budget(n_devices)
+    if budget is None or plan.state_bytes <= budget:
+        return [(group, plan)]
+    parts = split_to_fit(plan, budget)
+    if len(parts) == 1:
+        return [(group, plan)]
+    console.print(f"{plan.todo[0][0].config.task}: {sum(c.config.seeds for c, _ in plan.todo)} runs need "
+                  f"{plan.state_bytes / 1e9:.1f} GB of round state, more than the {budget / 1e9:.1f} GB that fit "
+                  f"this device: running them as {len(parts)} programs ({', '.join(str(len(p)) for p in parts)} "
+                  "cell(s) each)")
+    return [(part, plan_group(part, out_root, console=console, **kw)) for part in parts]
 
 
 def lower_plan(plan: Plan):
@@ -238,8 +308,13 @@ def run_group(group: list[Cell], out_root: str | Path, *, force: bool = False, r
     `plan`/`compiled`: the group's plan and a future of its `timed_compile`, when made ahead (run_cells)."""
     console = console or Console()
     if plan is None:
-        plan = plan_group(group, out_root, force=force, resume=resume, checkpoint_every=checkpoint_every,
-                          console=console, devices=devices)
+        parts = plan_to_fit(group, out_root, console, force=force, resume=resume,
+                            checkpoint_every=checkpoint_every, devices=devices)
+        if len(parts) > 1:  # too large for the device together: each part on its own
+            kw = dict(force=force, resume=resume, checkpoint_every=checkpoint_every, progress=progress,
+                      tensorboard=tensorboard, console=console, on_chunk=on_chunk, devices=devices)
+            return [s for part, p in parts for s in run_group(part, out_root, plan=p, **kw)]
+        plan = parts[0][1]
     if plan is None:
         return [RunFolder(Path(out_root) / safe_name(c.name)).summary() for c in group]
     todo, env, strategy, fed = plan.todo, plan.env, plan.strategy, plan.fed
@@ -409,9 +484,9 @@ def run_cells(cells: list[Cell], out_root: str | Path, compile_workers: int | No
     planned = []
     for group in group_cells(cells):
         try:
-            planned.append((group, plan_group(group, out_root, force=kw.get("force", False),
-                                              resume=kw.get("resume", False), devices=kw.get("devices"),
-                                              checkpoint_every=kw.get("checkpoint_every", 0), console=console)))
+            planned += plan_to_fit(group, out_root, console, force=kw.get("force", False),
+                                   resume=kw.get("resume", False), devices=kw.get("devices"),
+                                   checkpoint_every=kw.get("checkpoint_every", 0))
         except RunError as err:
             console.print(f"[red]error:[/] {err}")
             errors.append(err)
@@ -435,16 +510,25 @@ def run_cells(cells: list[Cell], out_root: str | Path, compile_workers: int | No
     return summaries, errors
 
 
-def compile_groups(cells: list[Cell], devices: int | None = None, console: Console | None = None) -> list[dict]:
+def compile_groups(cells: list[Cell], devices: int | None = None,
+                   console: Console | None = None) -> tuple[list[dict], list[RunError]]:
     """Compile each group's chunk program, one at a time, and report its compile time and device memory;
-    nothing is run or written (`fdrl table/grid/run --compile-only`)."""
+    nothing is run or written (`fdrl table/grid/run --compile-only`). A group that cannot be planned
+    (e.g. a cell too large for the device) is reported and the others still compile."""
     import tempfile
 
     console = console or Console()
-    rows = []
+    rows, errors = [], []
     with tempfile.TemporaryDirectory() as scratch:  # plan_group checks folders; none exist here
-        for group in group_cells(cells):
-            plan = plan_group(group, scratch, force=True, devices=devices, console=console)
+        plans = []
+        for g in group_cells(cells):
+            try:
+                plans += [p for _, p in plan_to_fit(g, scratch, console, force=True, devices=devices)]
+            except RunError as err:
+                console.print(f"[red]error:[/] {err}")
+                errors.append(err)
+        for plan in plans:
+            group = plan.group
             t0 = time.perf_counter()
             lowered = lower_plan(plan)
             trace_s = time.perf_counter() - t0
@@ -460,7 +544,7 @@ def compile_groups(cells: list[Cell], devices: int | None = None, console: Conso
             mb = "?" if nbytes is None else f"{nbytes / 1e6:.1f} MB"
             console.print(f"{config.label:>12} {config.task:<14} {row['runs']} run(s) x {config.clients} clients: "
                           f"trace {trace_s:.1f} s, compile {compile_s:.1f} s, device memory {mb}", soft_wrap=True)
-    return rows
+    return rows, errors
 
 
 def run(config: Config, out_root: str | Path = "runs", name: str | None = None, console: Console | None = None,

@@ -232,10 +232,41 @@ def test_compile_only_compiles_each_group_once_and_writes_nothing(tmp_path, caps
     td3 = TD3Config(hidden=8, batch_size=4, warmup_steps=3)
     base = small_config(td3=td3)
     cells = [Cell("a", base), Cell("b", base.replace(seed=7)), Cell("c", small_config(method="QAvg", td3=td3))]
-    rows = compile_groups(cells)
-    assert [r["cells"] for r in rows] == [["a", "b"], ["c"]]  # seeds share a program; plain TD3 is another
+    rows, errors = compile_groups(cells)
+    assert errors == [] and [r["cells"] for r in rows] == [["a", "b"], ["c"]]  # seeds share a program; plain TD3 is another
     assert [r["runs"] for r in rows] == [2 * base.seeds, base.seeds]
     assert all(r["compile_s"] > 0 and r["device_bytes"] > 0 for r in rows)
     out = tmp_path / "never"
     assert main(["run", "--compile-only", "--rounds", "2", "--clients", "2", "--out", str(out)]) == 0
     assert "compile" in capsys.readouterr().out and not out.exists()
+
+
+def test_a_group_too_large_for_the_device_runs_as_programs_that_fit(tmp_path, monkeypatch, capsys):
+    from experiments import runner
+    from fdrl_jax.communication import tree_bytes
+
+    cells = [Cell(f"c{i}", small_config(**{**TINY, "seed": i})) for i in range(3)]
+    plan = runner.plan_group(cells, tmp_path / "probe")
+    assert plan.state_bytes == tree_bytes(plan.init(*plan.init_args))  # what init allocates, counted before
+    per_cell = plan.state_bytes // 3
+    monkeypatch.setattr(runner, "memory_budget", lambda devices: 2 * per_cell + per_cell // 2)
+    out = tmp_path / "out"
+    summaries, errors = run_cells(cells, out, progress=False)
+    assert errors == [] and [s["batched_runs"] for s in summaries] == [4, 4, 2]
+    batched = [json.loads((out / c.name / "config.json").read_text())["batched_with"] for c in cells]
+    assert batched == [["c0", "c1"], ["c0", "c1"], ["c2"]]
+    monkeypatch.setattr(runner, "memory_budget", lambda devices: None)  # unknown: one program
+    run_group(cells, tmp_path / "together", progress=False)
+    for c in cells:  # split or together, the same numbers
+        assert _rows(out / c.name) == _rows(tmp_path / "together" / c.name)
+
+    # a cell that cannot fit alone: one line naming it and what to change, exit 2, nothing written
+    monkeypatch.setattr(runner, "memory_budget", lambda devices: per_cell // 2)
+    capsys.readouterr()
+    big = tmp_path / "big"
+    assert main(["run", "--method", "QAvg", "--rounds", "2", "--clients", "2", "--seeds", "2", "--td3.hidden", "8",
+                 "--td3.batch-size", "4", "--td3.warmup-steps", "3", "--local-steps", "5", "--out", str(big),
+                 "--name", "b", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("fdrl run: error: b: its 2 run(s) x 2 clients need ")
+    assert "--td3.buffer-size" in err and "Traceback" not in err and not (big / "b").exists()
