@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The learner benchmarks of BENCHMARKS.md in one call on a GPU machine, from the repository root:
+# The GPU benchmarks of BENCHMARKS.md in one call on a GPU machine, from the repository root:
 #   bash benchmarks/gpu.sh [OUTDIR]
 # Each step has its own time limit (seconds, env vars below) so that a slow one cannot starve the rest;
 # every row is written to OUTDIR as it comes (fdrl bench --out), and a short summary is printed last.
@@ -21,6 +21,24 @@ step() {  # step NAME LIMIT ARGS...: one fdrl bench call, its log in OUTDIR/NAME
   echo "   rc ${PIPESTATUS[0]}"
 }
 
+run() {  # run NAME LIMIT CMD...: any command, its log in OUTDIR/NAME.log
+  local name=$1 limit=$2
+  shift 2
+  echo "== $name (limit ${limit} s): $*"
+  timeout -k 10 "$limit" "$@" 2>&1 | grep -v -e "^Failed to import" -e "settotalmass" -e "warnings.warn" \
+    -e "UserWarning" > "$out/$name.log"
+  echo "   rc ${PIPESTATUS[0]}"
+  grep -E "run\(s\) x|error|== |matmul" "$out/$name.log"
+}
+py=${PYTHON:-python3}
+
+# the full round's compile time and memory, each task of Tables 1 and 2 (one cell per MuJoCo task)
+run compile-table1 "${LIMIT_COMPILE1:-400}" $fdrl table 1 --only ours+qavg-obs_noise0 --compile-only
+run compile-table2 "${LIMIT_COMPILE2:-150}" $fdrl table 2 --only ours+fedkl --compile-only
+# Pendulum at small K, beside plain TD3 and SB3
+step pendulum-small "${LIMIT_SMALL:-150}" bench --task pendulum --clients 5,50 --steps 100 --repeats 3 --plain --peer 1
+# kernel by kernel: the critic, actor and AM pieces and the full step at K = 500
+run trace "${LIMIT_TRACE:-200}" $py benchmarks/trace_pieces.py --clients 500 --out "$out/trace.json"
 # halfcheetah (MJX, Brax's solver): the full method at K = 5, 50, 500 beside SB3 on the same task
 step halfcheetah "${LIMIT_HALFCHEETAH:-200}" bench --task halfcheetah --clients 5,50,500 --steps 50 --repeats 3 --peer 1
 # Pendulum at the largest K, beside plain TD3 and SB3, with the piece-by-piece profile at K = 500
