@@ -195,9 +195,10 @@ def split_to_fit(plan: Plan, budget: int) -> list[list[Cell]]:
         need = n * per_run
         if need > budget:
             t = cell.config.td3
+            capacity = min(t.buffer_size, cell.config.rounds * local_steps(cell.config))
             raise RunError(
                 f"{cell.name}: its {n} run(s) x {cell.config.clients} clients need {need / 1e9:.1f} GB of round "
-                f"state (replay buffers of {t.buffer_size:,} transitions in {t.buffer_dtype}), more than the "
+                f"state (replay buffers of {capacity:,} transitions in {t.buffer_dtype}), more than the "
                 f"{budget / 1e9:.1f} GB this device can hold; lower --td3.buffer-size, use --td3.buffer-dtype "
                 "bfloat16, run fewer --seeds, or shard the clients over more devices (--devices)")
         if groups[-1] and used + need > budget:

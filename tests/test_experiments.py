@@ -233,7 +233,8 @@ def test_compile_only_compiles_each_group_once_and_writes_nothing(tmp_path, caps
     base = small_config(td3=td3)
     cells = [Cell("a", base), Cell("b", base.replace(seed=7)), Cell("c", small_config(method="QAvg", td3=td3))]
     rows, errors = compile_groups(cells)
-    assert errors == [] and [r["cells"] for r in rows] == [["a", "b"], ["c"]]  # seeds share a program; plain TD3 is another
+    assert errors == []
+    assert [r["cells"] for r in rows] == [["a", "b"], ["c"]]  # seeds share a program; plain TD3 is another
     assert [r["runs"] for r in rows] == [2 * base.seeds, base.seeds]
     assert all(r["compile_s"] > 0 and r["device_bytes"] > 0 for r in rows)
     out = tmp_path / "never"
@@ -269,4 +270,5 @@ def test_a_group_too_large_for_the_device_runs_as_programs_that_fit(tmp_path, mo
                  "--name", "b", "--no-progress"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("fdrl run: error: b: its 2 run(s) x 2 clients need ")
-    assert "--td3.buffer-size" in err and "Traceback" not in err and not (big / "b").exists()
+    assert "(replay buffers of 10 transitions in float32)" in err and "--td3.buffer-size" in err
+    assert "Traceback" not in err and not (big / "b").exists()
