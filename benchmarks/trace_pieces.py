@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 
 import envs
+from experiments.profile import piece_loop
 from experiments.roofline import update_pieces
 from experiments.timing import median_spread, timed_calls
 from fdrl_jax.config import Config, validate
@@ -111,10 +112,7 @@ def main() -> None:
         if name not in pieces:
             continue
         step, carry, _ = pieces[name]
-        batched = jax.tree.map(lambda x: jnp.broadcast_to(x, (k, *x.shape)).copy(), carry)
-        loop = jax.jit(lambda c: jax.lax.fori_loop(0, args.iters, lambda _, c: jax.vmap(step)(c), c),
-                       donate_argnums=0)
-        wall, lines = kernel_table(loop.lower(batched).compile(), batched, args.iters)
+        wall, lines = kernel_table(*piece_loop(step, carry, k, args.iters), args.iters)
         traces[name] = {"wall_ms_per_iter": wall * 1e3, "lines": lines}
         show(name, wall, lines)
 

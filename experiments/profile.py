@@ -20,11 +20,17 @@ from experiments.roofline import update_cost, update_pieces
 from experiments.timing import median_spread, timed_calls
 
 
-def _time(step, carry, clients: int, iters: int, repeats: int) -> float:
-    """Median seconds of one iteration of `step` over `clients` clients."""
+def piece_loop(step, carry, clients: int, iters: int):
+    """(compiled loop, its carry): `step` vmapped over `clients` copies of `carry`, run `iters` times in
+    one jitted call with the carry donated, as the round runs it."""
     batched = jax.tree.map(lambda x: jnp.broadcast_to(x, (clients, *x.shape)).copy(), carry)
     loop = jax.jit(lambda c: jax.lax.fori_loop(0, iters, lambda _, c: jax.vmap(step)(c), c), donate_argnums=0)
-    compiled = loop.lower(batched).compile()
+    return loop.lower(batched).compile(), batched
+
+
+def _time(step, carry, clients: int, iters: int, repeats: int) -> float:
+    """Median seconds of one iteration of `step` over `clients` clients."""
+    compiled, batched = piece_loop(step, carry, clients, iters)
 
     def call():  # the donated carry is threaded from call to call
         nonlocal batched

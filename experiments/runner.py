@@ -159,7 +159,12 @@ class Plan(NamedTuple):
     init_args: tuple  # (keys,) or (keys, psi): the runs' keys and noise levels
     init: Any  # the jitted init of every run (placed on the mesh when sharded)
     shardings: Any  # the state's NamedShardings, or None on one device
-    state_bytes: int  # the round state of every run to do, summed over the devices
+    abstract: Any  # the round state of every run to do, as shapes (jax.eval_shape of init)
+
+    @property
+    def state_bytes(self) -> int:
+        """Bytes of the round state, summed over the devices."""
+        return tree_bytes(self.abstract)
 
 
 # The share of a device's memory that a group's round state may take; the rest is left to the chunk's
@@ -262,8 +267,8 @@ def plan_group(group: list[Cell], out_root: str | Path, *, force: bool = False, 
                                                   for c, _ in todo])),)
     chunk, init, shardings = sharding.jit_sharded(make_chunk_fn(fed.round, chunk_rounds, config.rounds),
                                                   jax.vmap(fed.init), init_args, mesh)
-    state_bytes = tree_bytes(jax.eval_shape(jax.vmap(fed.init), *init_args))
-    return Plan(group, todo, env, strategy, fed, chunk, init_args, init, shardings, state_bytes)
+    abstract = jax.eval_shape(jax.vmap(fed.init), *init_args)
+    return Plan(group, todo, env, strategy, fed, chunk, init_args, init, shardings, abstract)
 
 
 def plan_to_fit(group: list[Cell], out_root: str | Path, console: Console,
@@ -289,8 +294,7 @@ def plan_to_fit(group: list[Cell], out_root: str | Path, console: Console,
 
 def lower_plan(plan: Plan):
     """Trace the group's chunk on abstract state (no memory is allocated for it)."""
-    abstract = jax.eval_shape(jax.vmap(plan.fed.init), *plan.init_args)
-    return plan.chunk.lower(abstract, 0)
+    return plan.chunk.lower(plan.abstract, 0)
 
 
 def timed_compile(lowered) -> tuple[Any, float]:
