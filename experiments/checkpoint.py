@@ -16,7 +16,18 @@ import orbax.checkpoint as ocp
 
 
 def _is_key(x: Any) -> bool:
-    return isinstance(x, jax.Array) and jnp.issubdtype(x.dtype, jax.dtypes.prng_key)
+    """A typed PRNG key array, or the shape of one."""
+    dtype = getattr(x, "dtype", None)
+    return dtype is not None and jnp.issubdtype(dtype, jax.dtypes.prng_key)
+
+
+def _key_impl(like: Any) -> Any:
+    """The PRNG implementation of a key array or of its `jax.ShapeDtypeStruct` (key_impl takes arrays only)."""
+    if isinstance(like, jax.Array):
+        return jax.random.key_impl(like)
+    found = []
+    jax.eval_shape(lambda k: found.append(jax.random.key_impl(k)), like)
+    return found[0]
 
 
 def to_saveable(state: Any) -> Any:
@@ -24,8 +35,15 @@ def to_saveable(state: Any) -> Any:
 
 
 def from_saveable(raw: Any, like: Any) -> Any:
-    return jax.tree.map(lambda r, l: jax.random.wrap_key_data(r, impl=jax.random.key_impl(l)) if _is_key(l) else r,
-                        raw, like)
+    return jax.tree.map(lambda r, l: jax.random.wrap_key_data(r, impl=_key_impl(l)) if _is_key(l) else r, raw, like)
+
+
+def saveable_shapes(like: Any) -> Any:
+    """What `to_saveable(like)` would be, as `jax.ShapeDtypeStruct`s with `like`'s shardings; `like` may be
+    arrays or shapes, so a state can be restored without first building one."""
+    shapes = jax.eval_shape(to_saveable, like)
+    return jax.tree.map(lambda s, l: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=getattr(l, "sharding", None)),
+                        shapes, like)
 
 
 class Checkpoints:
@@ -45,10 +63,10 @@ class Checkpoints:
         return self.manager.latest_step()
 
     def restore(self, like: Any, step: int | None = None) -> tuple[int, Any]:
-        """(next round, state) of checkpoint `step` (default: the newest), shaped like `like`."""
+        """(next round, state) of checkpoint `step` (default: the newest), shaped and placed like `like`
+        (arrays, or `jax.ShapeDtypeStruct`s with shardings: no state need exist before the restore)."""
         step = self.latest() if step is None else step
-        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, to_saveable(like))
-        raw = self.manager.restore(step, args=ocp.args.StandardRestore(abstract))
+        raw = self.manager.restore(step, args=ocp.args.StandardRestore(saveable_shapes(like)))
         return step, from_saveable(raw, like)
 
     def close(self) -> None:

@@ -303,6 +303,32 @@ def timed_compile(lowered) -> tuple[Any, float]:
     return lowered.compile(), time.perf_counter() - t0
 
 
+def restore_runs(plan: Plan, checkpoints: list[Checkpoints], seeds: list[int], step: int) -> Any:
+    """The group's round state from its cells' checkpoints at `step`, each restored straight into its
+    place (shapes and shardings from `plan.abstract`, no initial state built first) and joined leaf by
+    leaf, each part's leaf freed as it is joined: the peak is one state and one leaf (building a state
+    first, then restoring and joining beside it, held three)."""
+    shardings = plan.shardings if plan.shardings is not None else jax.tree.map(lambda _: None, plan.abstract)
+
+    def cell_shape(n):
+        return jax.tree.map(lambda a, s: jax.ShapeDtypeStruct((n,) + a.shape[1:], a.dtype, sharding=s),
+                            plan.abstract, shardings)
+
+    parts = [ck.restore(cell_shape(n), step)[1] for ck, n in zip(checkpoints, seeds)]
+    if len(parts) == 1:
+        return parts[0]
+    treedef = jax.tree.structure(parts[0])
+    leaves = [jax.tree.leaves(p) for p in parts]
+    del parts
+    joined = []
+    for i in range(treedef.num_leaves):
+        joined.append(jnp.concatenate([ls[i] for ls in leaves]))
+        for ls in leaves:
+            ls[i] = None
+    state = jax.tree.unflatten(treedef, joined)
+    return state if plan.shardings is None else jax.device_put(state, plan.shardings)
+
+
 def run_group(group: list[Cell], out_root: str | Path, *, force: bool = False, resume: bool = False,
               checkpoint_every: int = 0, progress: bool = True, tensorboard: bool = False,
               console: Console | None = None, on_chunk: Callable[[int], None] | None = None,
@@ -327,10 +353,11 @@ def run_group(group: list[Cell], out_root: str | Path, *, force: bool = False, r
     chunk_rounds = min(config.chunk_rounds, config.rounds)
     seeds = [c.config.seeds for c, _ in todo]
     offsets = np.cumsum([0] + seeds)
-    state = plan.init(*plan.init_args)
 
-    cell_slice = lambda tree, j: jax.tree.map(lambda x: x[offsets[j]:offsets[j + 1]], tree)
-    start = 0
+    def cell_slice(tree, j):  # cell j's runs (the whole tree, not a copy of it, for a group of one cell)
+        return tree if len(todo) == 1 else jax.tree.map(lambda x: x[offsets[j]:offsets[j + 1]], tree)
+
+    start, state = 0, None
     checkpoints = [Checkpoints(f.checkpoint_path) for _, f in todo] if (checkpoint_every or resume) else []
     if resume and all(ck.latest() is not None for ck in checkpoints):
         steps = [set(ck.manager.all_steps()) for ck in checkpoints]
@@ -338,13 +365,12 @@ def run_group(group: list[Cell], out_root: str | Path, *, force: bool = False, r
         if not common:
             raise RunError(f"--resume: the checkpoints of {', '.join(c.name for c, _ in todo)} share no round")
         start = max(common)
-        parts = [ck.restore(cell_slice(state, j), start)[1] for j, ck in enumerate(checkpoints)]
-        state = jax.tree.map(lambda *xs: jnp.concatenate(xs), *parts)
-        if plan.shardings is not None:
-            state = jax.device_put(state, plan.shardings)
+        state = restore_runs(plan, checkpoints, seeds, start)
         console.print(f"resuming {', '.join(c.name for c, _ in todo)} at round {start + 1}")
     elif resume and any(f.started() for _, f in todo):
         console.print("[yellow]--resume: no checkpoint found; starting over[/]")
+    if state is None:
+        state = plan.init(*plan.init_args)
 
     # run 0, client 0: sparsity and buffer size (gathered to every process when the clients are sharded)
     first = sharding.gather(lambda c: jax.tree.map(lambda x: x[0, 0], c), state.clients, plan.shardings)

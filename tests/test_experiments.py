@@ -6,6 +6,7 @@ import envs
 import numpy as np
 import pytest
 
+from experiments import runner
 from experiments.cli import main
 from experiments.grid import load_grid
 from experiments.presets import table_cells
@@ -65,9 +66,11 @@ def test_bad_table_arguments_exit_2(capsys, tmp_path):
     assert not (tmp_path / "t").exists()
 
 
-def test_resumed_run_equals_the_uninterrupted_one_exactly(tmp_path):
+@pytest.mark.parametrize("n_cells", [1, 2])
+def test_resumed_run_equals_the_uninterrupted_one_exactly(tmp_path, monkeypatch, n_cells):
     config = small_config(**TINY)
-    full = run_group([Cell("a", config)], tmp_path / "full", progress=False)[0]
+    group = [Cell(name, config.replace(seed=i)) for i, name in enumerate("ab"[:n_cells])]  # one program
+    full = run_group(group, tmp_path / "full", progress=False)
     stop = int(np.random.default_rng(7).integers(1, config.rounds))  # a random round before the end
 
     def interrupt(done):
@@ -75,15 +78,27 @@ def test_resumed_run_equals_the_uninterrupted_one_exactly(tmp_path):
             raise KeyboardInterrupt
 
     with pytest.raises(Interrupted, match=f"after round {stop}; checkpoint saved"):
-        run_group([Cell("a", config)], tmp_path / "cut", progress=False, on_chunk=interrupt)  # Ctrl-C saves anyway
-    assert len(_rows(tmp_path / "cut" / "a")) == stop * config.seeds
-    assert not (tmp_path / "cut" / "a" / "summary.json").exists()
+        run_group(group, tmp_path / "cut", progress=False, on_chunk=interrupt)  # Ctrl-C saves anyway
+    for cell in group:
+        assert len(_rows(tmp_path / "cut" / cell.name)) == stop * config.seeds
+        assert not (tmp_path / "cut" / cell.name / "summary.json").exists()
     with pytest.raises(RunError, match="holds an unfinished run; pass --resume"):
-        run_group([Cell("a", config)], tmp_path / "cut", progress=False)
-    resumed = run_group([Cell("a", config)], tmp_path / "cut", progress=False, resume=True, checkpoint_every=100)[0]
-    assert resumed["resumed_at_round"] == stop
-    assert _rows(tmp_path / "cut" / "a") == _rows(tmp_path / "full" / "a")  # every metric of every round, bit-equal
-    assert resumed["final_return_seeds"] == full["final_return_seeds"]
+        run_group(group, tmp_path / "cut", progress=False)
+
+    # the state is restored straight from the checkpoints: building a fresh one first held it twice
+    def no_init(*args, **kw):
+        raise AssertionError("--resume built an initial state before restoring")
+
+    planned = runner.plan_group
+    monkeypatch.setattr(runner, "plan_group", lambda *a, **kw: planned(*a, **kw)._replace(init=no_init))
+    resumed = run_group(group, tmp_path / "cut", progress=False, resume=True, checkpoint_every=100)
+    for cell, r, f in zip(group, resumed, full):
+        assert r["resumed_at_round"] == stop
+        # every metric of every round, bit-equal
+        assert _rows(tmp_path / "cut" / cell.name) == _rows(tmp_path / "full" / cell.name)
+        assert r["final_return_seeds"] == f["final_return_seeds"]
+    if n_cells == 2:
+        assert full[0]["final_return_seeds"] != full[1]["final_return_seeds"]  # the cells' states were not mixed
 
 
 def test_non_finite_loss_stops_its_group_names_it_and_keeps_the_rest(tmp_path):

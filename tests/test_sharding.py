@@ -85,3 +85,48 @@ def test_two_processes_over_loopback_equal_one_process(tmp_path):
     for a, b in zip(two, single):
         for k in ("eval_return", "critic_loss", "actor_loss", "q"):
             np.testing.assert_allclose(a[k], b[k], rtol=1e-5, err_msg=k)
+
+
+RESUME_SHARDED = """
+import json, sys
+import jax
+from experiments import runner
+from experiments.runner import Cell, Interrupted, run_group
+from fdrl_jax.config import TD3Config
+from tests.helpers import small_config
+
+out = sys.argv[1]
+config = small_config(method="QAvg", rounds=4, local_steps=5, chunk_rounds=1, seeds=2, clients=2,
+                      td3=TD3Config(hidden=8, batch_size=4, warmup_steps=3))
+group = [Cell("a", config), Cell("b", config.replace(seed=1))]
+run_group(group, out + "/full", progress=False, devices=2)
+
+def interrupt(done):
+    if done == 2:
+        raise KeyboardInterrupt
+
+try:
+    run_group(group, out + "/cut", progress=False, on_chunk=interrupt, devices=2)
+except Interrupted:
+    pass
+placed, restore = [], runner.restore_runs
+
+def spy(*args, **kw):
+    state = restore(*args, **kw)
+    placed.extend({len(x.sharding.device_set) for x in jax.tree.leaves(state)})
+    return state
+
+runner.restore_runs = spy
+resumed = run_group(group, out + "/cut", progress=False, resume=True, devices=2)
+rows = lambda cell, run: open(f"{out}/{run}/{cell}/metrics.jsonl").read()
+print(json.dumps({"equal": [rows(c, "cut") == rows(c, "full") for c in "ab"], "devices": sorted(set(placed)),
+                  "resumed_at": [r["resumed_at_round"] for r in resumed]}))
+"""
+
+
+def test_a_sharded_group_resumes_onto_its_devices_and_equals_the_uninterrupted_run(tmp_path):
+    done = subprocess.run([sys.executable, "-c", RESUME_SHARDED, str(tmp_path)], env=_fake_devices(2),
+                          capture_output=True, text=True, timeout=900, cwd=ROOT)
+    assert done.returncode == 0, done.stderr[-3000:]
+    result = json.loads(done.stdout.strip().splitlines()[-1])
+    assert result == {"equal": [True, True], "devices": [2], "resumed_at": [2, 2]}
