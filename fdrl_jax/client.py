@@ -91,6 +91,8 @@ def make_client_update(config: Config, env: DynamicEnv, strategy: Strategy) -> C
     total_steps = config.rounds * n_local
     capacity = buffer_capacity(config)
     warmup, delay = t_cfg.warmup_steps, t_cfg.policy_delay
+    interval = s_cfg.topology_interval
+    topology_on = config.st and s_cfg.sparsity > 0 and s_cfg.drop_fraction > 0
     max_a = env.max_action
 
     def init(weight_key: jax.Array, client_key: jax.Array, centre_key: jax.Array, obs_noise=None) -> ClientState:
@@ -115,7 +117,7 @@ def make_client_update(config: Config, env: DynamicEnv, strategy: Strategy) -> C
         )
 
     def learn(agent: AgentState, buffer: ReplayBuffer, fed, key, u, metrics):
-        k_b, k_aux_b, k_c, k_aux, k_dg = jax.random.split(key, 5)
+        k_b, k_aux_b, k_c, k_aux, _ = jax.random.split(key, 5)  # the fifth is drop/grow's (topology)
         batch = replay_sample(buffer, k_b, t_cfg.batch_size)
         agent, info = update_critic(td3, agent, batch, k_c)
         metrics = _record(metrics, info)
@@ -134,19 +136,33 @@ def make_client_update(config: Config, env: DynamicEnv, strategy: Strategy) -> C
                 fed = strategy.after_actor(fed, td3, agent, batch)
             return update_targets(td3, agent), fed, _record(metrics, info)
 
-        agent, fed, metrics = jax.lax.cond((u + 1) % delay == 0, actor_phase, lambda o: o, (agent, fed, metrics))
-        if config.st and s_cfg.sparsity > 0 and s_cfg.drop_fraction > 0:
-            fraction = sparse.drop_fraction_at(s_cfg.drop_fraction, s_cfg.drop_schedule, u, total_steps - warmup)
-            agent = jax.lax.cond(
-                (u + 1) % s_cfg.topology_interval == 0,
-                lambda a: drop_grow_agent(a, k_dg, fraction),
-                lambda a: a,
-                agent,
-            )
-        return agent, fed, metrics
+        return jax.lax.cond((u + 1) % delay == 0, actor_phase, lambda o: o, (agent, fed, metrics))
+
+    def is_topology_step(t):
+        """Whether drop/grow follows the update of global step t (every topology_interval-th update)."""
+        return (t >= warmup) & ((t - warmup + 1) % interval == 0)
+
+    def next_topology_step(t):
+        """The first global step at or after t that drop/grow follows."""
+        u = jnp.maximum(t - warmup, 0)
+        return warmup + u + (interval - 1 - u % interval)
+
+    def topology(client: ClientState, t, k_learn) -> ClientState:
+        """Drop/grow after the update of step t, with that step's learning key (its fifth split)."""
+        k_dg = jax.random.split(k_learn, 5)[4]
+        fraction = sparse.drop_fraction_at(s_cfg.drop_fraction, s_cfg.drop_schedule, t - warmup, total_steps - warmup)
+        return client.replace(agent=drop_grow_agent(client.agent, k_dg, fraction))
 
     def step(client: ClientState, t: jax.Array) -> tuple[ClientState, dict]:
-        """One env step and (after warm-up) one gradient update. `t`: global env-step index (unbatched)."""
+        """One env step, (after warm-up) one gradient update, and drop/grow where it is due. `t`: global
+        env-step index (unbatched). `local_phase` runs the same steps, with drop/grow between segments."""
+        client, metrics, k_learn = env_and_learn(client, t)
+        if topology_on:
+            client = jax.lax.cond(is_topology_step(t), lambda c: topology(c, t, k_learn), lambda c: c, client)
+        return client, metrics
+
+    def env_and_learn(client: ClientState, t: jax.Array) -> tuple[ClientState, dict, jax.Array]:
+        """A step without drop/grow; also returns the step's learning key, which drop/grow draws from."""
         key, k_noise, k_rand, k_env, k_learn = jax.random.split(client.key, 5)
         obs = client.env.obs
         a_pi, _ = td3.actor.apply(client.agent.actor.variables, obs)
@@ -179,11 +195,40 @@ def make_client_update(config: Config, env: DynamicEnv, strategy: Strategy) -> C
             key=key,
             episode_return=jnp.where(done, 0.0, ep_return),
         )
-        return client, metrics
+        return client, metrics, k_learn
+
+    def segments(client: ClientState, t0: jax.Array) -> tuple[ClientState, dict]:
+        """The steps t0 .. t0 + N_c - 1 as `step` runs them, in segments that each end at a drop/grow step
+        (or the phase's end), with drop/grow's conditional between segments instead of in every step.
+        Inside a step's loop XLA copied every mask twice per step (the conditional's pass-through branch
+        and its output into the loop's carry); between segments that happens once per segment."""
+        t_end = t0 + n_local
+        per_step = {name: jnp.zeros((n_local,)) for name in _zeros_metrics()}
+
+        def one_step(carry):
+            client, t, per_step, _ = carry
+            client, metrics, k_learn = env_and_learn(client, t)
+            per_step = {k: buf.at[t - t0].set(metrics[k]) for k, buf in per_step.items()}
+            return client, t + 1, per_step, k_learn
+
+        def segment(carry):
+            due = next_topology_step(carry[1])
+            stop = jnp.minimum(due + 1, t_end)
+            client, t, per_step, k_learn = jax.lax.while_loop(lambda c: c[1] < stop, one_step, carry)
+            client = jax.lax.cond(t - 1 == due, lambda c: topology(c, due, k_learn), lambda c: c, client)
+            return client, t, per_step, k_learn
+
+        carry = (client, jnp.asarray(t0, jnp.int32), per_step, client.key)
+        client, _, per_step, _ = jax.lax.while_loop(lambda c: c[1] < t_end, segment, carry)
+        return client, per_step
 
     def local_phase(client: ClientState, t0: jax.Array) -> tuple[ClientState, dict]:
-        """N_c local steps from global step t0 (a `lax.scan`); metrics averaged over the steps."""
-        client, per_step = jax.lax.scan(step, client, t0 + jnp.arange(n_local))
+        """N_c local steps from global step t0 (a `lax.scan`, or `segments` with drop/grow); metrics
+        averaged over the steps."""
+        if topology_on:
+            client, per_step = segments(client, t0)
+        else:
+            client, per_step = jax.lax.scan(step, client, t0 + jnp.arange(n_local))
         out = {}
         for name in METRIC_NAMES:
             n = jnp.sum(per_step[name + "_n"])

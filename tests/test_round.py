@@ -1,3 +1,6 @@
+import math
+import re
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -124,3 +127,85 @@ def test_end_to_end_learning_improves_return():
     curve = metrics["eval_return"][0].mean(-1)
     early, late = curve[:5].mean(), curve[-5:].mean()
     assert late > early + 300, (early, late)
+
+
+def test_local_phase_in_segments_equals_scanning_the_step_bit_for_bit():
+    # drop/grow every 3 updates, warm-up 10 and 7 steps a phase: drop/grow falls at varied places in the
+    # phases (after steps 12, 15, 18, ...), and one phase straddles the end of warm-up
+    config = small_config(method="QAvg", st=True, am=True, local_steps=7,
+                          td3=TD3Config(hidden=16, batch_size=8, warmup_steps=10),
+                          sparse=SparseConfig(sparsity=0.5, topology_interval=3, drop_fraction=0.3))
+    env = make_env(config)
+    fed = make_federation(config, env, make_strategy(config, env))
+    client = fed.client
+    state = jax.jit(jax.vmap(fed.init))(jax.random.split(jax.random.key(5), 1)).clients
+    state = jax.tree.map(lambda x: x[0], state)  # one run: (clients, ...)
+    segmented = jax.jit(jax.vmap(client.local_phase, in_axes=(0, None)))
+    scanned = jax.jit(jax.vmap(lambda c, t0: jax.lax.scan(client.step, c, t0 + jnp.arange(7)), in_axes=(0, None)))
+    a, b = state, state
+    for t0 in range(0, 28, 7):
+        a, metrics = segmented(a, jnp.int32(t0))
+        b, per_step = scanned(b, jnp.int32(t0))
+        for name in ("critic_loss", "actor_loss", "aux_l1"):
+            n = np.asarray(per_step[name + "_n"]).sum(1)
+            mean = np.where(n > 0, (np.asarray(per_step[name]) * np.asarray(per_step[name + "_n"])).sum(1), 0.0)
+            np.testing.assert_allclose(np.asarray(metrics[name]), mean / np.maximum(n, 1), rtol=1e-6)
+            np.testing.assert_array_equal(np.asarray(metrics[name + "_n"]), n)
+    key_data = lambda s: jax.tree.map(
+        lambda x: jax.random.key_data(x) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else x, s)
+    for x, y in zip(jax.tree.leaves(key_data(a)), jax.tree.leaves(key_data(b))):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    # drop/grow did run: the masks moved from their initial draw while each layer kept its count
+    before = jax.tree.leaves(state.agent.actor.masks)
+    after = jax.tree.leaves(a.agent.actor.masks)
+    assert any(np.any(np.asarray(m0) != np.asarray(m1)) for m0, m1 in zip(before, after))
+    for m0, m1 in zip(before, after):
+        np.testing.assert_array_equal(np.asarray(m0).sum((-2, -1)), np.asarray(m1).sum((-2, -1)))
+
+
+def _step_loop_copies(hlo_text: str, dtype: str) -> int:
+    """Bytes of `dtype` copies (outside fusions) run in each iteration of the innermost loop that does
+    matmuls (the local step's loop): its body and every computation it calls, fusions excepted."""
+    fused = set(re.findall(r"kind=k\w+, calls=%?([\w.\-]+)", hlo_text))
+    comps = {}
+    for comp in re.split(r"\n(?=\S)", hlo_text):
+        head = re.match(r"(?:ENTRY )?%?([\w.\-]+)", comp)
+        if head is not None:
+            comps[head.group(1)] = comp
+
+    def reach(name, seen):
+        if name in seen or name not in comps:
+            return seen
+        seen.add(name)
+        for line in comps[name].splitlines()[1:]:
+            callees = re.findall(r"(?:body|condition|to_apply|calls)=%?([\w.\-]+)", line)
+            for group in re.findall(r"branch_computations=\{([^}]*)\}", line):
+                callees += [c.strip().lstrip("%") for c in group.split(",")]
+            for c in callees:
+                reach(c, seen)
+        return seen
+
+    bodies = set(re.findall(r" while\(.*?body=%?([\w.\-]+)", hlo_text))
+    with_dots = {b for b in bodies if any(" dot(" in comps[c] or "custom-call" in comps[c] for c in reach(b, set()))}
+    inner = [b for b in with_dots if not any(o in reach(b, set()) - {b} for o in with_dots)]
+    assert len(inner) == 1, inner
+    total = 0
+    for c in reach(inner[0], set()) - fused:
+        for dims in re.findall(rf"= {dtype}\[([\d,]*)\]\S* copy\(", comps[c]):
+            total += math.prod(int(d) for d in dims.split(",") if d) * (1 if dtype == "pred" else 4)
+    return total
+
+
+def test_compiled_local_step_leaves_the_masks_in_place():
+    """ST's masks change only at drop/grow. With drop/grow's conditional inside the step's loop, XLA
+    copied every mask twice per step; `local_phase` runs it between segments of steps instead."""
+    config = small_config(method="Ours+QAvg", clients=4, td3=TD3Config(hidden=64, batch_size=8, warmup_steps=10),
+                          sparse=SparseConfig(sparsity=0.5, topology_interval=5))
+    env = make_env(config)
+    fed = make_federation(config, env, make_strategy(config, env))
+    state = jax.eval_shape(fed.init, jax.random.key(0)).clients
+    local = jax.vmap(fed.client.local_phase, in_axes=(0, None))
+    text = jax.jit(local, donate_argnums=0).lower(state, jnp.int32(10)).compile().as_text()
+    masks = sum(x.size for x in jax.tree.leaves((state.agent.actor.masks, state.agent.critic.masks,
+                                                 state.agent.aux.masks)))
+    assert _step_loop_copies(text, "pred") < 0.05 * masks  # inside the step: 2x the masks' bytes
