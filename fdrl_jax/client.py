@@ -138,12 +138,8 @@ def make_client_update(config: Config, env: DynamicEnv, strategy: Strategy) -> C
 
         return jax.lax.cond((u + 1) % delay == 0, actor_phase, lambda o: o, (agent, fed, metrics))
 
-    def is_topology_step(t):
-        """Whether drop/grow follows the update of global step t (every topology_interval-th update)."""
-        return (t >= warmup) & ((t - warmup + 1) % interval == 0)
-
     def next_topology_step(t):
-        """The first global step at or after t that drop/grow follows."""
+        """The first global step at or after t that drop/grow follows (every topology_interval-th update)."""
         u = jnp.maximum(t - warmup, 0)
         return warmup + u + (interval - 1 - u % interval)
 
@@ -158,7 +154,7 @@ def make_client_update(config: Config, env: DynamicEnv, strategy: Strategy) -> C
         env-step index (unbatched). `local_phase` runs the same steps, with drop/grow between segments."""
         client, metrics, k_learn = env_and_learn(client, t)
         if topology_on:
-            client = jax.lax.cond(is_topology_step(t), lambda c: topology(c, t, k_learn), lambda c: c, client)
+            client = jax.lax.cond(next_topology_step(t) == t, lambda c: topology(c, t, k_learn), lambda c: c, client)
         return client, metrics
 
     def env_and_learn(client: ClientState, t: jax.Array) -> tuple[ClientState, dict, jax.Array]:

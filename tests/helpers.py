@@ -1,9 +1,16 @@
-"""Small configurations and an independent NumPy forward pass for hand-checking the networks."""
+"""Small configurations, an independent NumPy forward pass for hand-checking the networks, and readers of
+compiled HLO text for the tests that count buffer copies."""
+import math
+import re
+
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 import envs
 from fdrl_jax.config import Config, SparseConfig, TD3Config, validate
+from fdrl_jax.round import make_federation
+from fdrl_jax.strategies import make_strategy
 
 
 def small_config(**changes) -> Config:
@@ -32,3 +39,29 @@ def np_mlp(params: dict, masks: dict, x: np.ndarray) -> tuple[np.ndarray, np.nda
 
 def index(tree, i):
     return jax.tree.map(lambda x: x[i], tree)
+
+
+def compiled_local_phase(config: Config) -> tuple[str, object]:
+    """(HLO text of the compiled, vmapped, donated local phase from step 10, the abstract client state)."""
+    env = make_env(config)
+    fed = make_federation(config, env, make_strategy(config, env))
+    state = jax.eval_shape(fed.init, jax.random.key(0)).clients
+    local = jax.vmap(fed.client.local_phase, in_axes=(0, None))
+    return jax.jit(local, donate_argnums=0).lower(state, jnp.int32(10)).compile().as_text(), state
+
+
+def hlo_computations(hlo_text: str) -> tuple[dict[str, str], set[str]]:
+    """(each computation's text by name, the names of fusion computations) of a compiled module."""
+    comps = {}
+    for comp in re.split(r"\n(?=\S)", hlo_text):
+        head = re.match(r"(?:ENTRY )?%?([\w.\-]+)", comp)
+        if head is not None:
+            comps[head.group(1)] = comp
+    return comps, set(re.findall(r"kind=k\w+, calls=%?([\w.\-]+)", hlo_text))
+
+
+def copied_bytes(computation: str, dtype: str) -> int:
+    """Bytes written by the `dtype` copy instructions of one computation's text."""
+    size = 1 if dtype == "pred" else int(re.search(r"\d+", dtype).group()) // 8
+    return sum(size * math.prod(int(d) for d in dims.split(",") if d)
+               for dims in re.findall(rf"= {dtype}\[([\d,]*)\]\S* copy\(", computation))

@@ -1,6 +1,3 @@
-import math
-import re
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -10,10 +7,8 @@ from jax.flatten_util import ravel_pytree
 from fdrl_jax.auxiliary import aux_actor_step, aux_loss, update_aux
 from fdrl_jax.config import AuxConfig, TD3Config
 from fdrl_jax.replay import Batch
-from fdrl_jax.round import make_federation
-from fdrl_jax.strategies import make_strategy
 from fdrl_jax.td3 import actor_loss, init_agent, make_td3, td_target
-from tests.helpers import make_env, small_config
+from tests.helpers import compiled_local_phase, copied_bytes, hlo_computations, small_config
 
 
 def _batch(key, n):
@@ -98,29 +93,13 @@ def test_literal_l1_is_zero():
     assert float(info["aux_l1"]) == 0.0
 
 
-def _copied_bytes(hlo_text: str) -> int:
-    """Bytes of the float32 `copy` instructions of a compiled module, outside fusions (real buffer copies)."""
-    fused = set(re.findall(r"kind=k\w+, calls=%?([\w.\-]+)", hlo_text))
-    total = 0
-    for comp in re.split(r"\n(?=\S)", hlo_text):
-        head = re.match(r"(?:ENTRY )?%?([\w.\-]+)", comp)
-        if head is None or head.group(1) in fused:
-            continue
-        for dims in re.findall(r"= f32\[([\d,]*)\]\S* copy\(", comp):
-            total += 4 * math.prod(int(d) for d in dims.split(",") if d)
-    return total
-
-
 def test_compiled_local_phase_updates_the_target_networks_in_place():
     """AM's TD target reads the target networks that the actor phase then soft-updates. Without a data
     dependency between the two, XLA keeps the old targets in copies (twice their size per step)."""
     config = small_config(method="AM+QAvg", clients=4, td3=TD3Config(hidden=64, batch_size=8, warmup_steps=10))
-    env = make_env(config)
-    fed = make_federation(config, env, make_strategy(config, env))
-    state = jax.eval_shape(fed.init, jax.random.key(0)).clients
-    local = jax.vmap(fed.client.local_phase, in_axes=(0, None))
-    text = jax.jit(local, donate_argnums=0).lower(state, jnp.int32(10)).compile().as_text()
+    text, state = compiled_local_phase(config)
     targets = sum(x.size * x.dtype.itemsize for x in jax.tree.leaves((state.agent.actor_target,
                                                                      state.agent.critic_target)))
     # without the dependency: 2.07x the targets' bytes; with it, 0.07x (small copies of biases and keys)
-    assert _copied_bytes(text) < 0.25 * targets
+    comps, fused = hlo_computations(text)
+    assert sum(copied_bytes(c, "f32") for n, c in comps.items() if n not in fused) < 0.25 * targets
