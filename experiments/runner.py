@@ -172,13 +172,18 @@ class Plan(NamedTuple):
 STATE_SHARE = 0.85
 
 
+def device_memory_limit() -> int | None:
+    """Bytes the backend lets this process allocate on one device; None where it does not say (CPU)."""
+    try:
+        return (jax.local_devices()[0].memory_stats() or {}).get("bytes_limit")
+    except jax.errors.JaxRuntimeError:  # a backend without memory statistics
+        return None
+
+
 def memory_budget(devices: int) -> int | None:
     """Bytes of round state that `devices` devices can hold: STATE_SHARE of what the backend lets the
     process allocate (on CPU, of the host's physical memory); None where neither is known."""
-    try:
-        limit = (jax.local_devices()[0].memory_stats() or {}).get("bytes_limit")
-    except jax.errors.JaxRuntimeError:  # a backend without memory statistics
-        limit = None
+    limit = device_memory_limit()
     if limit is None and jax.default_backend() == "cpu":
         try:
             limit = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
@@ -278,7 +283,7 @@ def plan_to_fit(group: list[Cell], out_root: str | Path, console: Console,
     plan = plan_group(group, out_root, console=console, **kw)
     if plan is None:
         return [(group, None)]
-    n_devices = 1 if plan.shardings is None else jax.tree.leaves(plan.shardings)[0].mesh.size
+    n_devices = plan_devices(plan)
     budget = memory_budget(n_devices)
     if budget is None or plan.state_bytes <= budget:
         return [(group, plan)]
@@ -292,9 +297,46 @@ def plan_to_fit(group: list[Cell], out_root: str | Path, console: Console,
     return [(part, plan_group(part, out_root, console=console, **kw)) for part in parts]
 
 
+def plan_devices(plan: Plan) -> int:
+    """How many devices the group's clients are sharded over."""
+    return 1 if plan.shardings is None else jax.tree.leaves(plan.shardings)[0].mesh.size
+
+
 def lower_plan(plan: Plan):
     """Trace the group's chunk on abstract state (no memory is allocated for it)."""
     return plan.chunk.lower(plan.abstract, 0)
+
+
+def program_bytes(compiled) -> int | None:
+    """Device memory (per device) that a compiled program needs while it runs: its arguments, outputs
+    and temporaries, less the outputs written over donated arguments; None where XLA does not say."""
+    mem = compiled.memory_analysis()
+    if mem is None:
+        return None
+    return int(mem.argument_size_in_bytes + mem.output_size_in_bytes + mem.temp_size_in_bytes
+               - mem.alias_size_in_bytes)
+
+
+def check_fits(plan: Plan, compiled) -> None:
+    """RunError, before anything is run or written, when the compiled chunk needs more device memory
+    than the device allows. `plan_to_fit` sized the group by its round state alone; this also counts
+    the chunk's temporaries (a step's batches and activations for every client, the aggregate)."""
+    limit, need = device_memory_limit(), program_bytes(compiled)
+    if limit is None or need is None or need <= limit:
+        return
+    config, n = plan.todo[0][0].config, plan_devices(plan)
+    runs = sum(c.config.seeds for c, _ in plan.todo)
+    per = "" if n == 1 else f" on each of its {n} devices"
+    raise RunError(f"{', '.join(c.name for c, _ in plan.todo)}: the compiled round needs {need / 1e9:.1f} GB of "
+                   f"device memory{per} ({plan.state_bytes / n / 1e9:.1f} GB of it round state for {runs} run(s) x "
+                   f"{config.clients} clients), more than the {limit / 1e9:.1f} GB a device allows; run fewer "
+                   "seeds or clients at once (--seeds, --clients), a smaller --td3.batch-size or "
+                   "--td3.buffer-size, or shard the clients over more devices (--devices)")
+
+
+def out_of_memory(err: Exception) -> bool:
+    """Whether a runtime error is the device running out of memory."""
+    return isinstance(err, jax.errors.JaxRuntimeError) and "RESOURCE_EXHAUSTED" in str(err)
 
 
 def timed_compile(lowered) -> tuple[Any, float]:
@@ -357,6 +399,13 @@ def run_group(group: list[Cell], out_root: str | Path, *, force: bool = False, r
     def cell_slice(tree, j):  # cell j's runs (the whole tree, not a copy of it, for a group of one cell)
         return tree if len(todo) == 1 else jax.tree.map(lambda x: x[offsets[j]:offsets[j + 1]], tree)
 
+    names = ", ".join(c.name for c, _ in todo)
+    console.print(f"[bold]{config.label}[/] on {config.task}: {config.clients} clients × {sum(seeds)} run(s) "
+                  f"({names}), {config.rounds} rounds × {local_steps(config)} steps → {out_root}")
+    t_start = time.perf_counter()
+    compiled, compile_s = compiled.result() if compiled is not None else timed_compile(lower_plan(plan))
+    check_fits(plan, compiled)  # before any state is made or folder written to
+
     start, state = 0, None
     checkpoints = [Checkpoints(f.checkpoint_path) for _, f in todo] if (checkpoint_every or resume) else []
     if resume and all(ck.latest() is not None for ck in checkpoints):
@@ -389,12 +438,6 @@ def run_group(group: list[Cell], out_root: str | Path, *, force: bool = False, r
         last_row.append(rows[-1] if rows else None)
         logs.append(f.metrics_path.open("a") if primary else open(os.devnull, "w"))
         writers.append(_tensorboard(f.path) if tensorboard and primary else None)
-    names = ", ".join(c.name for c, _ in todo)
-    console.print(f"[bold]{config.label}[/] on {config.task}: {config.clients} clients × {sum(seeds)} run(s) "
-                  f"({names}), {config.rounds} rounds × {local_steps(config)} steps → {out_root}")
-
-    t_start = time.perf_counter()
-    compiled, compile_s = compiled.result() if compiled is not None else timed_compile(lower_plan(plan))
     steady_s, steady_rounds = 0.0, 0
     steps_per_round = local_steps(config) * config.clients * sum(seeds)
     columns = [TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total} rounds"),
@@ -416,6 +459,14 @@ def run_group(group: list[Cell], out_root: str | Path, *, force: bool = False, r
                     metrics = jax.tree.map(np.asarray, out[1])  # synchronises with the device
                     if on_chunk is not None:
                         on_chunk(chunk_start + min(chunk_rounds, config.rounds - chunk_start))
+                except jax.errors.JaxRuntimeError as err:
+                    if not out_of_memory(err):
+                        raise
+                    kept = f"last checkpoint: round {last_saved}" if checkpoints and last_saved else "no checkpoint kept"
+                    raise RunError(f"{names}: the device ran out of memory in round {chunk_start + 1} (another "
+                                   "process on it, or temporaries XLA did not count); the rounds before it are in "
+                                   f"metrics.jsonl ({kept}); free the device or run fewer seeds or clients at "
+                                   "once") from None
                 except KeyboardInterrupt:  # the chunk in flight finishes, then it is written and saved
                     if out is None:
                         raise
@@ -564,9 +615,7 @@ def compile_groups(cells: list[Cell], devices: int | None = None,
             lowered = lower_plan(plan)
             trace_s = time.perf_counter() - t0
             compiled, compile_s = timed_compile(lowered)
-            mem = compiled.memory_analysis()
-            nbytes = None if mem is None else int(mem.argument_size_in_bytes + mem.output_size_in_bytes
-                                                   + mem.temp_size_in_bytes - mem.alias_size_in_bytes)
+            nbytes = program_bytes(compiled)
             config = group[0].config
             row = {"task": config.task, "label": config.label, "cells": [c.name for c in group],
                    "runs": sum(c.config.seeds for c in group), "clients": config.clients, "trace_s": trace_s,
@@ -575,6 +624,11 @@ def compile_groups(cells: list[Cell], devices: int | None = None,
             mb = "?" if nbytes is None else f"{nbytes / 1e6:.1f} MB"
             console.print(f"{config.label:>12} {config.task:<14} {row['runs']} run(s) x {config.clients} clients: "
                           f"trace {trace_s:.1f} s, compile {compile_s:.1f} s, device memory {mb}", soft_wrap=True)
+            try:
+                check_fits(plan, compiled)
+            except RunError as err:
+                console.print(f"[red]error:[/] {err}")
+                errors.append(err)
     return rows, errors
 
 

@@ -287,3 +287,63 @@ def test_a_group_too_large_for_the_device_runs_as_programs_that_fit(tmp_path, mo
     assert err.count("\n") == 1 and err.startswith("fdrl run: error: b: its 2 run(s) x 2 clients need ")
     assert "(replay buffers of 10 transitions in float32)" in err and "--td3.buffer-size" in err
     assert "Traceback" not in err and not (big / "b").exists()
+
+
+def _tree_bytes(folder):
+    return {p.relative_to(folder): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_a_round_too_large_for_the_device_stops_before_anything_is_written(tmp_path, monkeypatch):
+    """The state fits (plan_to_fit) but the compiled chunk, with its temporaries, does not: a clear error
+    before any state is made or folder touched, here on resuming an interrupted run."""
+    config = small_config(**TINY)
+    cell = Cell("r", config)
+
+    def interrupt(done):
+        if done == 2:
+            raise KeyboardInterrupt
+
+    with pytest.raises(Interrupted):
+        run_group([cell], tmp_path, progress=False, on_chunk=interrupt)
+    before = _tree_bytes(tmp_path / "r")
+    state_bytes = runner.plan_group([cell], tmp_path / "probe").state_bytes
+    monkeypatch.setattr(runner, "memory_budget", lambda devices: None)
+    monkeypatch.setattr(runner, "device_memory_limit", lambda: state_bytes + 1)  # the state alone would fit
+    made = []
+    planned = runner.plan_group
+    monkeypatch.setattr(runner, "plan_group",
+                        lambda *a, **kw: planned(*a, **kw)._replace(init=lambda *x: made.append(1)))
+    with pytest.raises(RunError, match=r"^r: the compiled round needs .* GB of device memory \(.* GB of it round "
+                                       r"state for 2 run\(s\) x 2 clients\), more than the .* a device allows; "
+                                       r"run fewer seeds or clients at once \(--seeds, --clients\)") as err:
+        run_group([cell], tmp_path, progress=False, resume=True)
+    assert err.value.code == 2 and made == []
+    assert _tree_bytes(tmp_path / "r") == before  # metrics and checkpoint untouched
+
+    rows, errors = runner.compile_groups([cell])  # --compile-only reports it too
+    assert rows[0]["device_bytes"] > state_bytes + 1 and len(errors) == 1 and "compiled round needs" in str(errors[0])
+
+
+def test_running_out_of_device_memory_mid_run_is_a_clear_error_that_keeps_the_rounds_done(tmp_path, monkeypatch):
+    import jax
+
+    class FailsInRound3:  # the compiled chunk, failing as XLA does when an allocation fails
+        def __init__(self, compiled):
+            self.compiled, self.calls = compiled, 0
+
+        def memory_analysis(self):
+            return self.compiled.memory_analysis()
+
+        def __call__(self, state, chunk_start):
+            if chunk_start == 2:
+                raise jax.errors.JaxRuntimeError("RESOURCE_EXHAUSTED: Out of memory while trying to allocate 1 bytes.")
+            return self.compiled(state, chunk_start)
+
+    timed = runner.timed_compile
+    monkeypatch.setattr(runner, "timed_compile", lambda lowered: (FailsInRound3(timed(lowered)[0]), 0.0))
+    config = small_config(**TINY)
+    with pytest.raises(RunError, match=r"^m: the device ran out of memory in round 3 .* the rounds before it are in "
+                                       r"metrics.jsonl \(last checkpoint: round 2\)") as err:
+        run_group([Cell("m", config)], tmp_path, progress=False, checkpoint_every=1)
+    assert err.value.code == 2
+    assert len(_rows(tmp_path / "m")) == 2 * config.seeds and not (tmp_path / "m" / "summary.json").exists()
