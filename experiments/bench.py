@@ -27,6 +27,7 @@ from fdrl_jax.config import Config, validate
 from fdrl_jax.replay import replay_bytes
 from fdrl_jax.round import make_federation
 from fdrl_jax.strategies import make_strategy
+from experiments.memory import device_memory_limit, out_of_memory, program_bytes
 from experiments.roofline import roofline, update_cost
 from experiments.timing import median_spread, timed_calls
 
@@ -42,6 +43,10 @@ def client_bytes(client) -> dict[str, int]:
     }
 
 
+class DoesNotFit(Exception):
+    """A client count too large for the device; `fdrl bench` reports it and goes on."""
+
+
 def bench_updates(config: Config, clients: int, seeds: int = 1, steps: int = 100, repeats: int = 5,
                   devices: int | None = None) -> dict:
     """`devices`: time the sharded code path, clients split over that many devices (fdrl_jax.sharding)."""
@@ -55,18 +60,31 @@ def bench_updates(config: Config, clients: int, seeds: int = 1, steps: int = 100
         out, metrics = jax.vmap(run)(clients_state)
         return out, metrics["critic_loss"]
 
-    state = jax.jit(jax.vmap(fed.init))(jax.random.split(jax.random.key(config.seed), seeds)).clients
-    jitted = jax.jit(local, donate_argnums=0)
+    def make_state(keys):
+        return jax.vmap(fed.init)(keys).clients
+
+    keys = jax.random.split(jax.random.key(config.seed), seeds)
+    abstract = jax.eval_shape(make_state, keys)  # compiled, and checked to fit, before any state is made
+    init, jitted = jax.jit(make_state), jax.jit(local, donate_argnums=0)
     if devices is not None:
         mesh = sharding.client_mesh(devices)
         sharding.check_clients(clients, mesh)
-        split = jax.tree.map(lambda _: sharding.client_sharding(mesh), state)
-        state = jax.device_put(state, split)
+        split = jax.tree.map(lambda _: sharding.client_sharding(mesh), abstract)
+        init = jax.jit(make_state, out_shardings=split)
         jitted = jax.jit(local, donate_argnums=0, in_shardings=(split,),
                          out_shardings=(split, sharding.client_sharding(mesh)))
     t0 = time.perf_counter()
-    compiled = jitted.lower(state).compile()
+    compiled = jitted.lower(abstract).compile()
     compile_s = time.perf_counter() - t0
+    need, limit = program_bytes(compiled), device_memory_limit()
+    if need is not None and limit is not None and need > limit:
+        raise DoesNotFit(f"needs {need / 1e9:.1f} GB of device memory, {limit / 1e9:.1f} GB allowed")
+    try:
+        state = init(keys)
+    except jax.errors.JaxRuntimeError as err:
+        if out_of_memory(err):
+            raise DoesNotFit("ran out of device memory making its state") from None
+        raise
     loss = None
 
     def call():  # the donated state is threaded from call to call
@@ -74,7 +92,12 @@ def bench_updates(config: Config, clients: int, seeds: int = 1, steps: int = 100
         state, loss = compiled(state)
         return loss
 
-    median, spread = median_spread(timed_calls(call, repeats))
+    try:
+        median, spread = median_spread(timed_calls(call, repeats))
+    except jax.errors.JaxRuntimeError as err:
+        if out_of_memory(err):
+            raise DoesNotFit("ran out of device memory while running") from None
+        raise
     updates = clients * seeds * steps
     stats = jax.devices()[0].memory_stats() or {}
     per_client = client_bytes(jax.tree.map(lambda x: x[0, 0], state))
@@ -123,10 +146,20 @@ def main_bench(config: Config, clients: list[int], seeds: list[int], steps: int,
                       f"(torch {peer_row['torch']}); K sequential agents run at this rate for every K")
         rows.append(peer_row)
     costs: dict = {}  # per label: the model is compiled once, not per client count
+    too_large: dict = {}  # per label: the smallest (K, seeds) that did not fit; larger ones are not tried
     for k in clients:
         for s in seeds:
             for c in labels:
-                row = bench_updates(c, k, s, steps, repeats)
+                if any(k >= k0 and s >= s0 for k0, s0 in too_large.get(c.label, [])):
+                    continue
+                try:
+                    row = bench_updates(c, k, s, steps, repeats)
+                except DoesNotFit as err:
+                    too_large.setdefault(c.label, []).append((k, s))
+                    console.print(f"{c.label:>12} {c.task} K={k:<5d} seeds={s:<3d} does not fit the device: {err}")
+                    rows.append({"task": c.task, "label": c.label, "clients": k, "seeds": s, "fits": False,
+                                 "reason": str(err), "device": jax.devices()[0].device_kind})
+                    continue
                 for d in devices or []:  # the sharded code path beside the unsharded one
                     shard_row = bench_updates(c, k, s, steps, repeats, devices=d)
                     shard_row["x_unsharded_time"] = row["client_updates_per_s"] / shard_row["client_updates_per_s"]
@@ -152,8 +185,10 @@ def main_bench(config: Config, clients: list[int], seeds: list[int], steps: int,
                     console.print(profile_table(row["profile"], row["median_s"] / steps))
                 if out:
                     Path(out).write_text(json.dumps(rows, indent=2))
-            if plain:
-                full, base = rows[-2], rows[-1]
+            pair = [r for r in rows if r.get("clients") == k and r.get("seeds") == s and "devices" in r
+                    and r["devices"] is None]
+            if plain and len(pair) == 2:
+                full, base = pair
                 full["x_plain_time"] = base["client_updates_per_s"] / full["client_updates_per_s"]
                 console.print(f"   ST + AM cost: {full['x_plain_time']:.2f}x plain TD3's time per update")
     if out:
@@ -165,7 +200,7 @@ def main_bench(config: Config, clients: list[int], seeds: list[int], steps: int,
 def summary_table(rows: list[dict]):
     from rich.table import Table
 
-    learner = [r for r in rows if "clients" in r and r.get("devices") is None]
+    learner = [r for r in rows if "clients" in r and r.get("devices") is None and r.get("fits", True)]
     device = learner[0]["device"] if learner else ""
     table = Table(title=f"client-updates/s on {device} (jax {jax.__version__})")
     for col in ("method", "task", "K", "seeds", "updates/s", "spread", "x plain time", "x SB3", "GFLOP/update",

@@ -35,6 +35,7 @@ from fdrl_jax.replay import replay_bytes
 from fdrl_jax.round import make_chunk_fn, make_federation
 from fdrl_jax.strategies import make_strategy
 from experiments.checkpoint import Checkpoints
+from experiments.memory import device_memory_limit, out_of_memory, program_bytes
 from experiments.store import FINAL_WINDOW, RunFolder, final_return, per_round_returns, safe_name
 
 LOSS_NAMES = ("critic_loss", "actor_loss", "q", "aux_l1", "aux_l2")
@@ -172,14 +173,6 @@ class Plan(NamedTuple):
 STATE_SHARE = 0.85
 
 
-def device_memory_limit() -> int | None:
-    """Bytes the backend lets this process allocate on one device; None where it does not say (CPU)."""
-    try:
-        return (jax.local_devices()[0].memory_stats() or {}).get("bytes_limit")
-    except jax.errors.JaxRuntimeError:  # a backend without memory statistics
-        return None
-
-
 def memory_budget(devices: int) -> int | None:
     """Bytes of round state that `devices` devices can hold: STATE_SHARE of what the backend lets the
     process allocate (on CPU, of the host's physical memory); None where neither is known."""
@@ -307,16 +300,6 @@ def lower_plan(plan: Plan):
     return plan.chunk.lower(plan.abstract, 0)
 
 
-def program_bytes(compiled) -> int | None:
-    """Device memory (per device) that a compiled program needs while it runs: its arguments, outputs
-    and temporaries, less the outputs written over donated arguments; None where XLA does not say."""
-    mem = compiled.memory_analysis()
-    if mem is None:
-        return None
-    return int(mem.argument_size_in_bytes + mem.output_size_in_bytes + mem.temp_size_in_bytes
-               - mem.alias_size_in_bytes)
-
-
 def check_fits(plan: Plan, compiled) -> None:
     """RunError, before anything is run or written, when the compiled chunk needs more device memory
     than the device allows. `plan_to_fit` sized the group by its round state alone; this also counts
@@ -332,11 +315,6 @@ def check_fits(plan: Plan, compiled) -> None:
                    f"{config.clients} clients), more than the {limit / 1e9:.1f} GB a device allows; run fewer "
                    "seeds or clients at once (--seeds, --clients), a smaller --td3.batch-size or "
                    "--td3.buffer-size, or shard the clients over more devices (--devices)")
-
-
-def out_of_memory(err: Exception) -> bool:
-    """Whether a runtime error is the device running out of memory."""
-    return isinstance(err, jax.errors.JaxRuntimeError) and "RESOURCE_EXHAUSTED" in str(err)
 
 
 def timed_compile(lowered) -> tuple[Any, float]:

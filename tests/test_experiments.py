@@ -169,6 +169,21 @@ def test_bench_counts_updates_and_bytes_per_client(capsys):
     assert "method: unknown method 'nope'" in capsys.readouterr().err
 
 
+def test_bench_reports_a_client_count_too_large_for_the_device_and_skips_larger_ones(tmp_path, capsys, monkeypatch):
+    from experiments import bench
+
+    limits = iter([None, 1])  # K = 2 fits (no limit known); K = 20 meets a 1-byte device
+    monkeypatch.setattr(bench, "device_memory_limit", lambda: next(limits))
+    out = tmp_path / "bench.json"
+    assert main(["bench", "--clients", "2,20,40", "--steps", "2", "--repeats", "1", "--hidden", "8",
+                 "--batch-size", "4", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "K=20    seeds=1   does not fit the device: needs " in text and "GB of device memory, 0.0 GB allowed" in text
+    rows = json.loads(out.read_text())
+    assert [(r["clients"], r.get("fits", True)) for r in rows] == [(2, True), (20, False)]  # 40 not tried
+    assert rows[0]["client_updates_per_s"] > 0
+
+
 def test_flop_model_matches_hand_count_and_roofline_bound():
     from experiments.roofline import matmul_flops, roofline, update_cost
 

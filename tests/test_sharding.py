@@ -50,6 +50,19 @@ def test_clients_must_divide_over_devices(tmp_path, capsys):
     assert done.returncode == 0, done.stderr[-2000:]
 
 
+def test_bench_times_the_sharded_path_beside_the_unsharded_one(tmp_path):
+    out = tmp_path / "bench.json"
+    code = ("from experiments.cli import main; import sys; sys.exit(main(['bench', '--clients', '2', '--steps', '2', "
+            f"'--repeats', '1', '--hidden', '8', '--batch-size', '4', '--devices', '2', '--out', {str(out)!r}]))")
+    done = subprocess.run([sys.executable, "-c", code], env=_fake_devices(2), capture_output=True, text=True,
+                          timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    sharded, alone = json.loads(out.read_text())
+    assert (sharded["devices"], alone["devices"]) == (2, None) and sharded["finite"] and alone["finite"]
+    assert sharded["x_unsharded_time"] == pytest.approx(alone["client_updates_per_s"]
+                                                        / sharded["client_updates_per_s"])
+
+
 @pytest.mark.parametrize("argv,message", [
     (["--num-processes", "2"], "--num-processes > 1 needs --coordinator"),
     (["--coordinator", "localhost:1234"], "needs --num-processes and --process-id"),
