@@ -160,6 +160,16 @@ def main_bench(config: Config, clients: list[int], seeds: list[int], steps: int,
                     rows.append({"task": c.task, "label": c.label, "clients": k, "seeds": s, "fits": False,
                                  "reason": str(err), "device": jax.devices()[0].device_kind})
                     continue
+                if peer_row is not None:
+                    row["x_sb3"] = row["client_updates_per_s"] / peer_row["client_updates_per_s"]
+                rows.append(row)
+                mem = row["bytes_per_client"]
+                console.print(f"{row['label']:>12} {row['task']} K={k:<5d} seeds={s:<3d} "
+                              f"{row['client_updates_per_s']:12,.0f} client-updates/s (spread {row['spread']:.1%})  "
+                              f"compile {row['compile_s']:.1f} s  per client: buffer {mem['buffer'] / 1e6:.1f} MB, "
+                              f"params {mem['params'] / 1e6:.2f} MB, optimizer {mem['optimizer'] / 1e6:.2f} MB")
+                if out:  # the rate is kept before the cost model compiles (tens of seconds on a GPU)
+                    Path(out).write_text(json.dumps(rows, indent=2))
                 for d in devices or []:  # the sharded code path beside the unsharded one
                     shard_row = bench_updates(c, k, s, steps, repeats, devices=d)
                     shard_row["x_unsharded_time"] = row["client_updates_per_s"] / shard_row["client_updates_per_s"]
@@ -169,15 +179,7 @@ def main_bench(config: Config, clients: list[int], seeds: list[int], steps: int,
                     rows.append(shard_row)
                 if c.label not in costs:
                     costs[c.label] = update_cost(c, envs.make_env(c.task, c.env))
-                row = _with_model(row, costs[c.label])
-                if peer_row is not None:
-                    row["x_sb3"] = row["client_updates_per_s"] / peer_row["client_updates_per_s"]
-                rows.append(row)
-                mem = row["bytes_per_client"]
-                console.print(f"{row['label']:>12} {row['task']} K={k:<5d} seeds={s:<3d} "
-                              f"{row['client_updates_per_s']:12,.0f} client-updates/s (spread {row['spread']:.1%})  "
-                              f"compile {row['compile_s']:.1f} s  per client: buffer {mem['buffer'] / 1e6:.1f} MB, "
-                              f"params {mem['params'] / 1e6:.2f} MB, optimizer {mem['optimizer'] / 1e6:.2f} MB")
+                row.update(_with_model(row, costs[c.label]))
                 if k in (pieces or []) and c is config and s == seeds[0]:
                     from experiments.profile import profile_pieces, profile_table
 

@@ -57,7 +57,7 @@ def test_bench_times_the_sharded_path_beside_the_unsharded_one(tmp_path):
     done = subprocess.run([sys.executable, "-c", code], env=_fake_devices(2), capture_output=True, text=True,
                           timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
-    sharded, alone = json.loads(out.read_text())
+    alone, sharded = json.loads(out.read_text())
     assert (sharded["devices"], alone["devices"]) == (2, None) and sharded["finite"] and alone["finite"]
     assert sharded["x_unsharded_time"] == pytest.approx(alone["client_updates_per_s"]
                                                         / sharded["client_updates_per_s"])
