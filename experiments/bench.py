@@ -27,7 +27,7 @@ from fdrl_jax.config import Config, validate
 from fdrl_jax.replay import replay_bytes
 from fdrl_jax.round import make_federation
 from fdrl_jax.strategies import make_strategy
-from experiments.memory import device_memory_limit, out_of_memory, program_bytes
+from experiments.memory import device_memory_limit, on_out_of_memory, program_bytes
 from experiments.roofline import roofline, update_cost
 from experiments.timing import median_spread, timed_calls
 
@@ -79,12 +79,8 @@ def bench_updates(config: Config, clients: int, seeds: int = 1, steps: int = 100
     need, limit = program_bytes(compiled), device_memory_limit()
     if need is not None and limit is not None and need > limit:
         raise DoesNotFit(f"needs {need / 1e9:.1f} GB of device memory, {limit / 1e9:.1f} GB allowed")
-    try:
+    with on_out_of_memory(lambda: DoesNotFit("ran out of device memory making its state")):
         state = init(keys)
-    except jax.errors.JaxRuntimeError as err:
-        if out_of_memory(err):
-            raise DoesNotFit("ran out of device memory making its state") from None
-        raise
     loss = None
 
     def call():  # the donated state is threaded from call to call
@@ -92,12 +88,8 @@ def bench_updates(config: Config, clients: int, seeds: int = 1, steps: int = 100
         state, loss = compiled(state)
         return loss
 
-    try:
+    with on_out_of_memory(lambda: DoesNotFit("ran out of device memory while running")):
         median, spread = median_spread(timed_calls(call, repeats))
-    except jax.errors.JaxRuntimeError as err:
-        if out_of_memory(err):
-            raise DoesNotFit("ran out of device memory while running") from None
-        raise
     updates = clients * seeds * steps
     stats = jax.devices()[0].memory_stats() or {}
     per_client = client_bytes(jax.tree.map(lambda x: x[0, 0], state))

@@ -1,6 +1,9 @@
 """What a device lets a process allocate, what a compiled program needs of it, and its running out."""
 from __future__ import annotations
 
+import contextlib
+from typing import Callable
+
 import jax
 
 
@@ -25,3 +28,14 @@ def program_bytes(compiled) -> int | None:
 def out_of_memory(err: Exception) -> bool:
     """Whether a runtime error is the device running out of memory."""
     return isinstance(err, jax.errors.JaxRuntimeError) and "RESOURCE_EXHAUSTED" in str(err)
+
+
+@contextlib.contextmanager
+def on_out_of_memory(error: Callable[[], Exception]):
+    """Raise `error()` instead of XLA's traceback when the device runs out of memory in the block."""
+    try:
+        yield
+    except jax.errors.JaxRuntimeError as err:
+        if not out_of_memory(err):
+            raise
+        raise error() from None

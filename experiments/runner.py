@@ -35,7 +35,7 @@ from fdrl_jax.replay import replay_bytes
 from fdrl_jax.round import make_chunk_fn, make_federation
 from fdrl_jax.strategies import make_strategy
 from experiments.checkpoint import Checkpoints
-from experiments.memory import device_memory_limit, out_of_memory, program_bytes
+from experiments.memory import device_memory_limit, on_out_of_memory, program_bytes
 from experiments.store import FINAL_WINDOW, RunFolder, final_return, per_round_returns, safe_name
 
 LOSS_NAMES = ("critic_loss", "actor_loss", "q", "aux_l1", "aux_l2")
@@ -432,19 +432,17 @@ def run_group(group: list[Cell], out_root: str | Path, *, force: bool = False, r
             task = bar.add_task(config.label, total=config.rounds, completed=start, speed="", ret="")
             for chunk_start in range(start, config.rounds, chunk_rounds):
                 t0, out, interrupted = time.perf_counter(), None, False
+                kept = f"last checkpoint: round {last_saved}" if checkpoints and last_saved else "no checkpoint kept"
+                oom = lambda: RunError(f"{names}: the device ran out of memory in round {chunk_start + 1} (another "
+                                       "process on it, or temporaries XLA did not count); the rounds before it are "
+                                       f"in metrics.jsonl ({kept}); free the device or run fewer seeds or clients "
+                                       "at once")
                 try:
-                    out = compiled(state, chunk_start)
-                    metrics = jax.tree.map(np.asarray, out[1])  # synchronises with the device
+                    with on_out_of_memory(oom):
+                        out = compiled(state, chunk_start)
+                        metrics = jax.tree.map(np.asarray, out[1])  # synchronises with the device
                     if on_chunk is not None:
                         on_chunk(chunk_start + min(chunk_rounds, config.rounds - chunk_start))
-                except jax.errors.JaxRuntimeError as err:
-                    if not out_of_memory(err):
-                        raise
-                    kept = f"last checkpoint: round {last_saved}" if checkpoints and last_saved else "no checkpoint kept"
-                    raise RunError(f"{names}: the device ran out of memory in round {chunk_start + 1} (another "
-                                   "process on it, or temporaries XLA did not count); the rounds before it are in "
-                                   f"metrics.jsonl ({kept}); free the device or run fewer seeds or clients at "
-                                   "once") from None
                 except KeyboardInterrupt:  # the chunk in flight finishes, then it is written and saved
                     if out is None:
                         raise

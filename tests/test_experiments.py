@@ -362,3 +362,17 @@ def test_running_out_of_device_memory_mid_run_is_a_clear_error_that_keeps_the_ro
         run_group([Cell("m", config)], tmp_path, progress=False, checkpoint_every=1)
     assert err.value.code == 2
     assert len(_rows(tmp_path / "m")) == 2 * config.seeds and not (tmp_path / "m" / "summary.json").exists()
+
+
+def test_only_running_out_of_device_memory_becomes_the_clear_error():
+    import jax
+
+    from experiments.memory import on_out_of_memory
+
+    with pytest.raises(RunError, match="^too big$") as err:
+        with on_out_of_memory(lambda: RunError("too big")):
+            raise jax.errors.JaxRuntimeError("RESOURCE_EXHAUSTED: Out of memory while trying to allocate 8 bytes.")
+    assert err.value.__cause__ is None and err.value.__suppress_context__  # no XLA traceback under it
+    with pytest.raises(jax.errors.JaxRuntimeError, match="INTERNAL"):
+        with on_out_of_memory(lambda: RunError("too big")):
+            raise jax.errors.JaxRuntimeError("INTERNAL: something else")
