@@ -27,7 +27,7 @@ from fdrl_jax.config import Config, validate
 from fdrl_jax.replay import replay_bytes
 from fdrl_jax.round import make_federation
 from fdrl_jax.strategies import make_strategy
-from experiments.memory import device_memory_limit, on_out_of_memory, program_bytes
+from experiments.memory import on_out_of_memory, over_device_limit
 from experiments.roofline import roofline, update_cost
 from experiments.timing import median_spread, timed_calls
 
@@ -76,8 +76,8 @@ def bench_updates(config: Config, clients: int, seeds: int = 1, steps: int = 100
     t0 = time.perf_counter()
     compiled = jitted.lower(abstract).compile()
     compile_s = time.perf_counter() - t0
-    need, limit = program_bytes(compiled), device_memory_limit()
-    if need is not None and limit is not None and need > limit:
+    if (over := over_device_limit(compiled)) is not None:
+        need, limit = over
         raise DoesNotFit(f"needs {need / 1e9:.1f} GB of device memory, {limit / 1e9:.1f} GB allowed")
     with on_out_of_memory(lambda: DoesNotFit("ran out of device memory making its state")):
         state = init(keys)

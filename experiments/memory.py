@@ -25,6 +25,15 @@ def program_bytes(compiled) -> int | None:
                - mem.alias_size_in_bytes)
 
 
+def over_device_limit(compiled) -> tuple[int, int] | None:
+    """(bytes needed, bytes allowed) per device where a compiled program needs more device memory than
+    the device allows; None where it fits or either figure is unknown (CPU)."""
+    need, limit = program_bytes(compiled), device_memory_limit()
+    if need is None or limit is None or need <= limit:
+        return None
+    return need, limit
+
+
 def out_of_memory(err: Exception) -> bool:
     """Whether a runtime error is the device running out of memory."""
     return isinstance(err, jax.errors.JaxRuntimeError) and "RESOURCE_EXHAUSTED" in str(err)

@@ -35,7 +35,7 @@ from fdrl_jax.replay import replay_bytes
 from fdrl_jax.round import make_chunk_fn, make_federation
 from fdrl_jax.strategies import make_strategy
 from experiments.checkpoint import Checkpoints
-from experiments.memory import device_memory_limit, on_out_of_memory, program_bytes
+from experiments.memory import device_memory_limit, on_out_of_memory, over_device_limit, program_bytes
 from experiments.store import FINAL_WINDOW, RunFolder, final_return, per_round_returns, safe_name
 
 LOSS_NAMES = ("critic_loss", "actor_loss", "q", "aux_l1", "aux_l2")
@@ -304,9 +304,9 @@ def check_fits(plan: Plan, compiled) -> None:
     """RunError, before anything is run or written, when the compiled chunk needs more device memory
     than the device allows. `plan_to_fit` sized the group by its round state alone; this also counts
     the chunk's temporaries (a step's batches and activations for every client, the aggregate)."""
-    limit, need = device_memory_limit(), program_bytes(compiled)
-    if limit is None or need is None or need <= limit:
+    if (over := over_device_limit(compiled)) is None:
         return
+    need, limit = over
     config, n = plan.todo[0][0].config, plan_devices(plan)
     runs = sum(c.config.seeds for c, _ in plan.todo)
     per = "" if n == 1 else f" on each of its {n} devices"
@@ -423,6 +423,9 @@ def run_group(group: list[Cell], out_root: str | Path, *, force: bool = False, r
                TimeElapsedColumn(), TimeRemainingColumn()]
     last_saved = start
 
+    def kept(what: str) -> str:  # which checkpoint an error leaves behind
+        return f"last {what}: round {last_saved}" if checkpoints and last_saved else "no checkpoint kept"
+
     def save(next_round):
         for j, ck in enumerate(checkpoints):
             ck.save(next_round, cell_slice(state, j))
@@ -432,11 +435,10 @@ def run_group(group: list[Cell], out_root: str | Path, *, force: bool = False, r
             task = bar.add_task(config.label, total=config.rounds, completed=start, speed="", ret="")
             for chunk_start in range(start, config.rounds, chunk_rounds):
                 t0, out, interrupted = time.perf_counter(), None, False
-                kept = f"last checkpoint: round {last_saved}" if checkpoints and last_saved else "no checkpoint kept"
                 oom = lambda: RunError(f"{names}: the device ran out of memory in round {chunk_start + 1} (another "
                                        "process on it, or temporaries XLA did not count); the rounds before it are "
-                                       f"in metrics.jsonl ({kept}); free the device or run fewer seeds or clients "
-                                       "at once")
+                                       f"in metrics.jsonl ({kept('checkpoint')}); free the device or run fewer "
+                                       "seeds or clients at once")
                 try:
                     with on_out_of_memory(oom):
                         out = compiled(state, chunk_start)
@@ -466,9 +468,9 @@ def run_group(group: list[Cell], out_root: str | Path, *, force: bool = False, r
                 if bad is not None:
                     name, run, i, client = bad
                     j = int(np.searchsorted(offsets, run, side="right") - 1)
-                    kept = f"last good checkpoint: round {last_saved}" if checkpoints and last_saved else "no checkpoint kept"
                     raise RunError(f"{todo[j][0].name} seed {run - offsets[j]}: non-finite {name} at round "
-                                   f"{chunk_start + i + 1}, client {client}; run group stopped ({kept})", code=3)
+                                   f"{chunk_start + i + 1}, client {client}; run group stopped "
+                                   f"({kept('good checkpoint')})", code=3)
                 done = chunk_start + n
                 if steady_s > 0:
                     speed = f"{steady_rounds * steps_per_round / steady_s:,.0f} env steps/s"

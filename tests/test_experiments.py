@@ -6,7 +6,7 @@ import envs
 import numpy as np
 import pytest
 
-from experiments import runner
+from experiments import memory, runner
 from experiments.cli import main
 from experiments.grid import load_grid
 from experiments.presets import table_cells
@@ -170,10 +170,10 @@ def test_bench_counts_updates_and_bytes_per_client(capsys):
 
 
 def test_bench_reports_a_client_count_too_large_for_the_device_and_skips_larger_ones(tmp_path, capsys, monkeypatch):
-    from experiments import bench
+    from experiments import memory
 
     limits = iter([None, 1])  # K = 2 fits (no limit known); K = 20 meets a 1-byte device
-    monkeypatch.setattr(bench, "device_memory_limit", lambda: next(limits))
+    monkeypatch.setattr(memory, "device_memory_limit", lambda: next(limits))
     out = tmp_path / "bench.json"
     assert main(["bench", "--clients", "2,20,40", "--steps", "2", "--repeats", "1", "--hidden", "8",
                  "--batch-size", "4", "--out", str(out)]) == 0
@@ -323,7 +323,7 @@ def test_a_round_too_large_for_the_device_stops_before_anything_is_written(tmp_p
     before = _tree_bytes(tmp_path / "r")
     state_bytes = runner.plan_group([cell], tmp_path / "probe").state_bytes
     monkeypatch.setattr(runner, "memory_budget", lambda devices: None)
-    monkeypatch.setattr(runner, "device_memory_limit", lambda: state_bytes + 1)  # the state alone would fit
+    monkeypatch.setattr(memory, "device_memory_limit", lambda: state_bytes + 1)  # the state alone would fit
     made = []
     planned = runner.plan_group
     monkeypatch.setattr(runner, "plan_group",
