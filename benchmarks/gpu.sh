@@ -50,10 +50,17 @@ fi
 want small && step pendulum-small "${LIMIT_SMALL:-150}" bench --task pendulum --clients 5,50 --steps 100 --repeats 3 --plain --peer 1
 # XLA's command buffers (CUDA graphs) A/B: off, the default, and with the schedule's conditionals and the scan
 # inside the graph (each conditional otherwise waits on the host for its predicate)
+cb=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN
 if want xla; then
-  cb=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN
   for v in "off:--xla_gpu_enable_command_buffer=" "default:" "cond-while:--xla_gpu_enable_command_buffer=$cb,CONDITIONAL,WHILE"; do
     XLA_FLAGS="${v#*:}" step "xla-${v%%:*}" "${LIMIT_XLA:-100}" bench --task pendulum --clients 5,500 --steps 100 --repeats 3
+  done
+fi
+# the same A/B on halfcheetah at K = 5, where MJX's solver loops (a host round trip per iteration without
+# WHILE in the graph) set the step's time
+if want xla-mjx; then
+  for v in "off:--xla_gpu_enable_command_buffer=" "default:" "cond-while:--xla_gpu_enable_command_buffer=$cb,CONDITIONAL,WHILE"; do
+    XLA_FLAGS="${v#*:}" step "xla-mjx-${v%%:*}" "${LIMIT_XLA_MJX:-120}" bench --task halfcheetah --clients 5 --steps 50 --repeats 3
   done
 fi
 # kernel by kernel: the critic, actor and AM pieces and the full step at K = 500
