@@ -170,8 +170,6 @@ def test_bench_counts_updates_and_bytes_per_client(capsys):
 
 
 def test_bench_reports_a_client_count_too_large_for_the_device_and_skips_larger_ones(tmp_path, capsys, monkeypatch):
-    from experiments import memory
-
     limits = iter([None, 1])  # K = 2 fits (no limit known); K = 20 meets a 1-byte device
     monkeypatch.setattr(memory, "device_memory_limit", lambda: next(limits))
     out = tmp_path / "bench.json"
