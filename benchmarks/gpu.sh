@@ -48,21 +48,18 @@ if want compile; then
 fi
 # Pendulum at small K, beside plain TD3 and SB3
 want small && step pendulum-small "${LIMIT_SMALL:-150}" bench --task pendulum --clients 5,50 --steps 100 --repeats 3 --plain --peer 1
-# XLA's command buffers (CUDA graphs) A/B: off, the default, and with the schedule's conditionals and the scan
-# inside the graph (each conditional otherwise waits on the host for its predicate)
-cb=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN
-if want xla; then
+# XLA's command buffers (CUDA graphs) A/B: off, the default, and with the schedule's conditionals and the
+# loops inside the graph (each conditional or loop iteration otherwise waits on the host for its predicate)
+xla_ab() {  # xla_ab NAME LIMIT ARGS...: the same fdrl call under each of the three settings
+  local name=$1 limit=$2 cb=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN v
+  shift 2
   for v in "off:--xla_gpu_enable_command_buffer=" "default:" "cond-while:--xla_gpu_enable_command_buffer=$cb,CONDITIONAL,WHILE"; do
-    XLA_FLAGS="${v#*:}" step "xla-${v%%:*}" "${LIMIT_XLA:-100}" bench --task pendulum --clients 5,500 --steps 100 --repeats 3
+    XLA_FLAGS="${v#*:}" step "$name-${v%%:*}" "$limit" "$@"
   done
-fi
-# the same A/B on halfcheetah at K = 5, where MJX's solver loops (a host round trip per iteration without
-# WHILE in the graph) set the step's time
-if want xla-mjx; then
-  for v in "off:--xla_gpu_enable_command_buffer=" "default:" "cond-while:--xla_gpu_enable_command_buffer=$cb,CONDITIONAL,WHILE"; do
-    XLA_FLAGS="${v#*:}" step "xla-mjx-${v%%:*}" "${LIMIT_XLA_MJX:-120}" bench --task halfcheetah --clients 5 --steps 50 --repeats 3
-  done
-fi
+}
+want xla && xla_ab xla "${LIMIT_XLA:-100}" bench --task pendulum --clients 5,500 --steps 100 --repeats 3
+# the same on halfcheetah at K = 5, where MJX's solver loops set the step's time
+want xla-mjx && xla_ab xla-mjx "${LIMIT_XLA_MJX:-120}" bench --task halfcheetah --clients 5 --steps 50 --repeats 3
 # kernel by kernel: the critic, actor and AM pieces and the full step at K = 500
 want trace && run trace "${LIMIT_TRACE:-200}" $py benchmarks/trace_pieces.py --clients 500 --out "$out/trace.json"
 # halfcheetah (MJX, Brax's solver): the full method at K = 5, 50, 500 beside SB3 on the same task
