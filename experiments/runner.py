@@ -263,8 +263,8 @@ def plan_group(group: list[Cell], out_root: str | Path, *, force: bool = False, 
     if env.noise_leaf:  # each run's psi, in the clients' centres from the first reset on
         init_args += (jnp.asarray(np.concatenate([np.full(c.config.seeds, c.config.env.obs_noise, np.float32)
                                                   for c, _ in todo])),)
-    chunk, init, shardings = sharding.jit_sharded(make_chunk_fn(fed.round, chunk_rounds, config.rounds),
-                                                  jax.vmap(fed.init), init_args, mesh)
+    chunk_fn = make_chunk_fn(fed.round, chunk_rounds, config.rounds, None if mesh else fed.runs_round)
+    chunk, init, shardings = sharding.jit_sharded(chunk_fn, jax.vmap(fed.init), init_args, mesh)
     abstract = jax.eval_shape(jax.vmap(fed.init), *init_args)
     return Plan(group, todo, env, strategy, fed, chunk, init_args, init, shardings, abstract)
 

@@ -8,6 +8,7 @@ global model on every client's environment, and communication accounting.
 """
 from __future__ import annotations
 
+import math
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -33,6 +34,27 @@ class Federation(NamedTuple):
     client: ClientFns
     init: Callable[[jax.Array], FedState]
     round: Callable[[FedState, jax.Array], tuple[FedState, dict]]
+    runs_round: Callable[[FedState, jax.Array], tuple[FedState, dict]]  # `round` vmapped over a leading runs axis
+
+
+def vmap_flat(fn: Callable, in_axes: tuple, lead: int) -> Callable:
+    """`fn` vmapped over the `lead` leading axes of its batched arguments (in_axes 0), as ONE vmap over
+    their flattened product, outputs reshaped back. Nested vmaps batch `fn`'s jaxpr (its while loops:
+    MJX's solver, the local phase's segments) once per level; flattened, the runs x clients round traces
+    in about 60% of the time. The reshapes are free on one device; a clients axis sharded over devices
+    cannot be merged with the runs axis in front of it, so the sharded round keeps nested vmaps."""
+    if lead == 1:
+        return jax.vmap(fn, in_axes=in_axes)
+
+    def flat_fn(*args):
+        batched = [a for a, ax in zip(args, in_axes) if ax == 0]
+        shape = jax.tree.leaves(batched)[0].shape[:lead]
+        n = math.prod(shape)
+        flat = lambda x: x.reshape((n,) + x.shape[lead:])
+        args = [jax.tree.map(flat, a) if ax == 0 else a for a, ax in zip(args, in_axes)]
+        return jax.tree.map(lambda x: x.reshape(shape + x.shape[1:]), jax.vmap(fn, in_axes=in_axes)(*args))
+
+    return flat_fn
 
 
 def make_federation(config: Config, env: DynamicEnv, strategy: Strategy) -> Federation:
@@ -50,50 +72,61 @@ def make_federation(config: Config, env: DynamicEnv, strategy: Strategy) -> Fede
         clients = strategy.init_clients(clients)
         return FedState(clients, strategy.init_server(clients), k_run)
 
-    def round_fn(state: FedState, round_index: jax.Array) -> tuple[FedState, dict]:
-        t0 = round_index * n_local
-        clients, train = jax.vmap(client.local_phase, in_axes=(0, None), axis_name="clients")(state.clients, t0)
-        payloads = jax.vmap(strategy.upload, in_axes=(0, None))(clients, state.server)
-        server, global_payload = strategy.aggregate(state.server, payloads, strategy.weights(clients))
+    def exchange(clients: ClientState, server):
+        """One run's upload, aggregation (+ ST's pruning), broadcast and download; the actors to evaluate."""
+        payloads = jax.vmap(strategy.upload, in_axes=(0, None))(clients, server)
+        server, global_payload = strategy.aggregate(server, payloads, strategy.weights(clients))
         server, global_payload = strategy.commit(server, global_payload, payloads)
         clients = jax.vmap(strategy.download, in_axes=(0, None, None))(clients, global_payload, server)
         if strategy.after_download is not None:
             clients = jax.vmap(strategy.after_download, in_axes=(0, None, None))(clients, global_payload, server)
-
-        eval_key = jax.random.fold_in(state.key, round_index)
-        actors = strategy.eval_actor(server, clients)
-        returns = jax.vmap(
-            lambda a, c, kk, like: evaluate(client.td3, env, a, c, kk, config.env.eval_episodes, like)
-        )(actors, clients.centre, jax.random.split(eval_key, k), clients.eval_env)
-
         up_dense, up_sparse = jax.vmap(payload_bytes)(payloads)
         down_dense, down_sparse = payload_bytes(global_payload)
-        metrics = {
-            "eval_return": returns,  # (K,)
-            **{name: v for name, v in train.items()},  # (K,) each
+        comm = {
             "upload_bytes_dense": up_dense,
             "upload_bytes_sparse": up_sparse,
             "download_bytes_dense": jnp.broadcast_to(down_dense, (k,)),
             "download_bytes_sparse": jnp.broadcast_to(down_sparse, (k,)),
         }
-        return FedState(clients, server, state.key), metrics
+        return clients, server, strategy.eval_actor(server, clients), comm
 
-    return Federation(client, init, round_fn)
+    def eval_one(actor, centre, key, like):
+        return evaluate(client.td3, env, actor, centre, key, config.env.eval_episodes, like)
+
+    def make_round(lead: int):
+        """The round over `lead` leading axes: 1 = one run's clients, 2 = runs x clients."""
+        per_run = (lambda f: f) if lead == 1 else jax.vmap
+
+        def round_fn(state: FedState, round_index: jax.Array) -> tuple[FedState, dict]:
+            t0 = round_index * n_local
+            clients, train = vmap_flat(client.local_phase, (0, None), lead)(state.clients, t0)
+            clients, server, actors, comm = per_run(exchange)(clients, state.server)
+            eval_keys = per_run(lambda key: jax.random.split(jax.random.fold_in(key, round_index), k))(state.key)
+            returns = vmap_flat(eval_one, (0, 0, 0, 0), lead)(actors, clients.centre, eval_keys, clients.eval_env)
+            metrics = {"eval_return": returns, **train, **comm}  # (K,) each, after any runs axis
+            return FedState(clients, server, state.key), metrics
+
+        return round_fn
+
+    return Federation(client, init, make_round(1), make_round(2))
 
 
 def make_round_fn(config: Config, env: DynamicEnv, strategy: Strategy):
     return make_federation(config, env, strategy).round
 
 
-def make_chunk_fn(round_fn, chunk_rounds: int, total_rounds: int):
+def make_chunk_fn(round_fn, chunk_rounds: int, total_rounds: int, runs_round=None):
     """`chunk(states, start_round) -> (states, metrics)` for states with a leading runs axis (seeds,
     batched hyperparameters): a scan over `chunk_rounds` rounds of the round vmapped over runs; metrics
     come back as (runs, chunk_rounds, ...). Rounds at or past `total_rounds` are skipped by a real cond
     (the start index is unbatched), so a last partial chunk reuses the same compiled program.
 
     The runs vmap sits inside the cond, not around it: JAX cannot vmap a cond whose branches call the
-    host (the gymnasium tasks' `io_callback`)."""
-    runs_round = jax.vmap(round_fn, in_axes=(0, None))
+    host (the gymnasium tasks' `io_callback`).
+
+    `runs_round`: the round over runs x clients, by default `round_fn` vmapped over runs; pass
+    `Federation.runs_round` (the same values, a shorter trace) when the clients axis is not sharded."""
+    runs_round = runs_round or jax.vmap(round_fn, in_axes=(0, None))
 
     def chunk(states, start_round):
         def body(s, r):

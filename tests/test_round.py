@@ -45,11 +45,11 @@ def test_payload_bytes_dense_and_sparse_by_hand():
     assert float(sparse_bytes) == 4 * 7 + 13 + 4 * 10 + 4 * 5
 
 
-def _run(config, rounds_per_chunk=2, seeds=1):
+def _run(config, rounds_per_chunk=2, seeds=1, flat=False):
     env = make_env(config)
     fed = make_federation(config, env, make_strategy(config, env))
     traces = {"chunk": 0}
-    chunk_fn = make_chunk_fn(fed.round, rounds_per_chunk, config.rounds)
+    chunk_fn = make_chunk_fn(fed.round, rounds_per_chunk, config.rounds, fed.runs_round if flat else None)
 
     def counted(state, start):
         traces["chunk"] += 1
@@ -114,6 +114,21 @@ def test_seeds_batched_equal_separate_runs():
     _, batched, _ = _run(config, seeds=2)
     _, single, _ = _run(config, seeds=1)
     np.testing.assert_allclose(batched["eval_return"][0], single["eval_return"][0], rtol=2e-4, atol=1e-3)
+
+
+def test_runs_round_on_one_flat_axis_equals_the_round_vmapped_over_runs():
+    # ST with drop/grow and AM, 2 runs x 3 clients, 3 rounds in chunks of 2 (the last one partial)
+    config = small_config(rounds=3, seeds=2, sparse=SparseConfig(sparsity=0.5, topology_interval=3, drop_fraction=0.3))
+    nested_state, nested, _ = _run(config, 2, seeds=2)
+    flat_state, flat, traces = _run(config, 2, seeds=2, flat=True)
+    assert traces["chunk"] == 1 and set(flat) == set(nested)
+    for name in nested:
+        assert flat[name].shape == nested[name].shape == (2, 3, 3), name
+        np.testing.assert_allclose(flat[name], nested[name], rtol=1e-5, atol=1e-6, err_msg=name)
+    masks = lambda s: jax.tree.leaves((s.clients.agent.actor.masks, s.clients.agent.aux.masks, s.server))
+    for x, y in zip(masks(flat_state), masks(nested_state)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6)
+    assert not np.allclose(flat["eval_return"][0], flat["eval_return"][1])  # the runs stayed apart
 
 
 @pytest.mark.slow
