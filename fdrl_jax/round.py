@@ -4,7 +4,9 @@
 that, for all clients at once (vmapped leading axis), runs N_c local env steps with one update each,
 drop/grow on schedule, upload, aggregation (+ top-k pruning under ST), broadcast, evaluation of the
 global model on every client's environment, and communication accounting.
-`make_chunk_fn` scans a chunk of rounds of all runs (seeds) into one call; the caller jits.
+`Federation.runs_round` is the same round over a leading runs axis (seeds, batched cells), with the
+per-client work vmapped once over runs x clients. `make_chunk_fn` scans a chunk of rounds of all runs
+into one call; the caller jits.
 """
 from __future__ import annotations
 
