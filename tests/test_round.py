@@ -125,8 +125,8 @@ def test_runs_round_on_one_flat_axis_equals_the_round_vmapped_over_runs():
     for name in nested:
         assert flat[name].shape == nested[name].shape == (2, 3, 3), name
         np.testing.assert_allclose(flat[name], nested[name], rtol=1e-5, atol=1e-6, err_msg=name)
-    masks = lambda s: jax.tree.leaves((s.clients.agent.actor.masks, s.clients.agent.aux.masks, s.server))
-    for x, y in zip(masks(flat_state), masks(nested_state)):
+    compared = lambda s: jax.tree.leaves((s.clients.agent.actor.masks, s.clients.agent.aux.masks, s.server))
+    for x, y in zip(compared(flat_state), compared(nested_state)):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6)
     assert not np.allclose(flat["eval_return"][0], flat["eval_return"][1])  # the runs stayed apart
 
