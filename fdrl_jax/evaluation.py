@@ -30,4 +30,7 @@ def evaluate(td3: TD3, env: DynamicEnv, actor_variables: dict, centre, key: jax.
         (_, ret, _), _ = jax.lax.scan(body, init, jax.random.split(k_steps, env.max_episode_steps))
         return ret
 
-    return jnp.mean(jax.vmap(episode)(jax.random.split(key, episodes)))
+    keys = jax.random.split(key, episodes)
+    if episodes == 1:  # the default: a size-1 vmap would batch the whole episode (MJX's loops too) once more
+        return episode(keys[0])
+    return jnp.mean(jax.vmap(episode)(keys))
