@@ -136,13 +136,20 @@ class DynamicEnv:
         return EpisodeState(physics, params, jnp.zeros((), jnp.int32), obs)
 
     def step(
-        self, key: jax.Array, state: EpisodeState, action: jax.Array, centre: Params, auto_reset: bool = True
+        self, key: jax.Array, state: EpisodeState, action: jax.Array, centre: Params, auto_reset: bool = True,
+        reset_axis: str | None = None,
     ) -> tuple[EpisodeState, StepResult]:
         """Step, then auto-reset (with freshly drawn physics) when the episode terminated or hit its
         time limit. Truncation is reported apart from termination so that learners bootstrap on it.
 
         `auto_reset=False` (JAX tasks; evaluation, which masks everything after the episode's end) keeps
-        stepping the finished episode and saves compiling a reset into the step."""
+        stepping the finished episode and saves compiling a reset into the step.
+
+        `reset_axis`: the name of the vmapped axis of clients stepping together, when the caller binds one
+        (`jax.vmap(..., axis_name=...)`). Under vmap a per-client reset runs on every step for every client
+        and is selected where done; for tasks with a `costly_reset` (MJX) it then runs under a conditional
+        on any client of that axis being done instead, which skips most steps' resets (an episode lasts up
+        to 1,000 steps). The values are the same either way."""
         t = state.t + 1
         time_up = t >= self.task.max_episode_steps
         if getattr(self.task, "host", False):
@@ -152,11 +159,19 @@ class DynamicEnv:
         truncated = time_up & ~terminated
         done = terminated | truncated
         cont = EpisodeState(physics, state.params, t, next_obs)
+        result = StepResult(reward, next_obs, terminated, truncated)
         if not auto_reset:
-            return cont, StepResult(reward, next_obs, terminated, truncated)
-        fresh = self.reset(key, centre)
-        new_state = jax.tree.map(lambda f, c: jnp.where(done, f, c), fresh, cont)
-        return new_state, StepResult(reward, next_obs, terminated, truncated)
+            return cont, result
+
+        def with_reset(cont):
+            fresh = self.reset(key, centre)
+            return jax.tree.map(lambda f, c: jnp.where(done, f, c), fresh, cont)
+
+        if reset_axis is None or not self.task.costly_reset:
+            return with_reset(cont), result
+        # psum over the axis is unbatched, so the conditional stays a conditional under the vmap
+        any_done = jax.lax.psum(done.astype(jnp.int32), reset_axis) > 0
+        return jax.lax.cond(any_done, with_reset, lambda c: c, cont), result
 
     def _host_step(self, key, state, action, centre, t, time_up):
         kp, kr = jax.random.split(key)

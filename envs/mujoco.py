@@ -120,6 +120,7 @@ def make_mujoco_task(name: str, backend: str = "mjx", solver: str = "brax") -> T
         default_rounds=100,
         td3_defaults=MUJOCO_TD3,
         prepare=lambda: brax_env(name, backend, solver),
+        costly_reset=True,
     )
 
 

@@ -25,7 +25,7 @@ from fdrl_jax import sharding
 from fdrl_jax.communication import tree_bytes
 from fdrl_jax.config import Config, validate
 from fdrl_jax.replay import replay_bytes
-from fdrl_jax.round import make_federation, vmap_flat
+from fdrl_jax.round import flat_local_phase, make_federation
 from fdrl_jax.strategies import make_strategy
 from experiments.memory import on_out_of_memory, over_device_limit
 from experiments.roofline import roofline, update_cost
@@ -57,7 +57,7 @@ def bench_updates(config: Config, clients: int, seeds: int = 1, steps: int = 100
 
     def local(clients_state):
         if devices is None:  # runs x clients as one vmapped axis, as the unsharded round has them
-            out, metrics = vmap_flat(fed.client.local_phase, (0, None), 2)(clients_state, jnp.int32(warmup))
+            out, metrics = flat_local_phase(fed.client, 2)(clients_state, jnp.int32(warmup))
         else:
             run = lambda c: jax.vmap(fed.client.local_phase, in_axes=(0, None))(c, jnp.int32(warmup))
             out, metrics = jax.vmap(run)(clients_state)

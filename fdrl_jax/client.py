@@ -40,6 +40,7 @@ METRIC_NAMES = ("critic_loss", "q", "actor_loss", "aux_l1", "aux_l2", "aux_j1", 
 class ClientFns(NamedTuple):
     td3: TD3
     init: Callable[..., ClientState]
+    # both also take `reset_axis=`: the name of a vmapped clients axis bound by the caller (DynamicEnv.step)
     step: Callable[[ClientState, jax.Array], tuple[ClientState, dict]]
     local_phase: Callable[[ClientState, jax.Array], tuple[ClientState, dict]]
 
@@ -149,15 +150,17 @@ def make_client_update(config: Config, env: DynamicEnv, strategy: Strategy) -> C
         fraction = sparse.drop_fraction_at(s_cfg.drop_fraction, s_cfg.drop_schedule, t - warmup, total_steps - warmup)
         return client.replace(agent=drop_grow_agent(client.agent, k_dg, fraction))
 
-    def step(client: ClientState, t: jax.Array) -> tuple[ClientState, dict]:
+    def step(client: ClientState, t: jax.Array, reset_axis: str | None = None) -> tuple[ClientState, dict]:
         """One env step, (after warm-up) one gradient update, and drop/grow where it is due. `t`: global
-        env-step index (unbatched). `local_phase` runs the same steps, with drop/grow between segments."""
-        client, metrics, k_learn = env_and_learn(client, t)
+        env-step index (unbatched). `local_phase` runs the same steps, with drop/grow between segments.
+        `reset_axis`: see `DynamicEnv.step`."""
+        client, metrics, k_learn = env_and_learn(client, t, reset_axis)
         if topology_on:
             client = jax.lax.cond(next_topology_step(t) == t, lambda c: topology(c, t, k_learn), lambda c: c, client)
         return client, metrics
 
-    def env_and_learn(client: ClientState, t: jax.Array) -> tuple[ClientState, dict, jax.Array]:
+    def env_and_learn(client: ClientState, t: jax.Array, reset_axis: str | None
+                      ) -> tuple[ClientState, dict, jax.Array]:
         """A step without drop/grow; also returns the step's learning key, which drop/grow draws from."""
         key, k_noise, k_rand, k_env, k_learn = jax.random.split(client.key, 5)
         obs = client.env.obs
@@ -165,7 +168,7 @@ def make_client_update(config: Config, env: DynamicEnv, strategy: Strategy) -> C
         explore = jnp.clip(a_pi + t_cfg.exploration_noise * max_a * jax.random.normal(k_noise, a_pi.shape), -max_a, max_a)
         random = jax.random.uniform(k_rand, a_pi.shape, minval=-max_a, maxval=max_a)
         action = jnp.where(t < warmup, random, explore)
-        env_state, res = env.step(k_env, client.env, action, client.centre)
+        env_state, res = env.step(k_env, client.env, action, client.centre, reset_axis=reset_axis)
         transition = Batch(obs, action, res.reward, res.next_obs, res.terminated.astype(jnp.float32))
         buffer = replay_add(client.buffer, transition)
         ep_return = client.episode_return + res.reward
@@ -193,7 +196,7 @@ def make_client_update(config: Config, env: DynamicEnv, strategy: Strategy) -> C
         )
         return client, metrics, k_learn
 
-    def segments(client: ClientState, t0: jax.Array) -> tuple[ClientState, dict]:
+    def segments(client: ClientState, t0: jax.Array, reset_axis: str | None) -> tuple[ClientState, dict]:
         """The steps t0 .. t0 + N_c - 1 as `step` runs them, in segments that each end at a drop/grow step
         (or the phase's end), with drop/grow's conditional between segments instead of in every step.
         Inside a step's loop XLA copied every mask twice per step (the conditional's pass-through branch
@@ -203,7 +206,7 @@ def make_client_update(config: Config, env: DynamicEnv, strategy: Strategy) -> C
 
         def one_step(carry):
             client, t, per_step, _ = carry
-            client, metrics, k_learn = env_and_learn(client, t)
+            client, metrics, k_learn = env_and_learn(client, t, reset_axis)
             per_step = {k: buf.at[t - t0].set(metrics[k]) for k, buf in per_step.items()}
             return client, t + 1, per_step, k_learn
 
@@ -218,13 +221,14 @@ def make_client_update(config: Config, env: DynamicEnv, strategy: Strategy) -> C
         client, _, per_step, _ = jax.lax.while_loop(lambda c: c[1] < t_end, segment, carry)
         return client, per_step
 
-    def local_phase(client: ClientState, t0: jax.Array) -> tuple[ClientState, dict]:
+    def local_phase(client: ClientState, t0: jax.Array, reset_axis: str | None = None
+                    ) -> tuple[ClientState, dict]:
         """N_c local steps from global step t0 (a `lax.scan`, or `segments` with drop/grow); metrics
-        averaged over the steps."""
+        averaged over the steps. `reset_axis`: see `DynamicEnv.step`."""
         if topology_on:
-            client, per_step = segments(client, t0)
+            client, per_step = segments(client, t0, reset_axis)
         else:
-            client, per_step = jax.lax.scan(step, client, t0 + jnp.arange(n_local))
+            client, per_step = jax.lax.scan(lambda c, t: step(c, t, reset_axis), client, t0 + jnp.arange(n_local))
         out = {}
         for name in METRIC_NAMES:
             n = jnp.sum(per_step[name + "_n"])

@@ -5,11 +5,12 @@ that, for all clients at once (vmapped leading axis), runs N_c local env steps w
 drop/grow on schedule, upload, aggregation (+ top-k pruning under ST), broadcast, evaluation of the
 global model on every client's environment, and communication accounting.
 `Federation.runs_round` is the same round over a leading runs axis (seeds, batched cells), with the
-per-client work vmapped once over runs x clients. `make_chunk_fn` scans a chunk of rounds of all runs
-into one call; the caller jits.
+per-client work vmapped once over runs x clients, whose env steps share one reset conditional.
+`make_chunk_fn` scans a chunk of rounds of all runs into one call; the caller jits.
 """
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any, Callable, NamedTuple
 
@@ -35,18 +36,23 @@ class FedState:
 class Federation(NamedTuple):
     client: ClientFns
     init: Callable[[jax.Array], FedState]
+    # one run; composes with any transformation (vmap over runs, clients sharded over devices)
     round: Callable[[FedState, jax.Array], tuple[FedState, dict]]
-    runs_round: Callable[[FedState, jax.Array], tuple[FedState, dict]]  # `round` vmapped over a leading runs axis
+    # `round` over a leading runs axis, per-client work on one flat axis (for state on one device)
+    runs_round: Callable[[FedState, jax.Array], tuple[FedState, dict]]
 
 
-def vmap_flat(fn: Callable, in_axes: tuple, lead: int) -> Callable:
+RESET_AXIS = "clients"  # the flat axis of clients whose env steps share one reset conditional
+
+
+def vmap_flat(fn: Callable, in_axes: tuple, lead: int, axis_name: str | None = None) -> Callable:
     """`fn` vmapped over the `lead` leading axes of its batched arguments (in_axes 0), as ONE vmap over
     their flattened product, outputs reshaped back. Nested vmaps batch `fn`'s jaxpr (its while loops:
     MJX's solver, the local phase's segments) once per level; flattened, the runs x clients round traces
     in about 60% of the time. The reshapes are free on one device; a clients axis sharded over devices
     cannot be merged with the runs axis in front of it, so the sharded round keeps nested vmaps."""
     if lead == 1:
-        return jax.vmap(fn, in_axes=in_axes)
+        return jax.vmap(fn, in_axes=in_axes, axis_name=axis_name)
 
     def flat_fn(*args):
         batched = [a for a, ax in zip(args, in_axes) if ax == 0]
@@ -54,9 +60,17 @@ def vmap_flat(fn: Callable, in_axes: tuple, lead: int) -> Callable:
         n = math.prod(shape)
         flat = lambda x: x.reshape((n,) + x.shape[lead:])
         args = [jax.tree.map(flat, a) if ax == 0 else a for a, ax in zip(args, in_axes)]
-        return jax.tree.map(lambda x: x.reshape(shape + x.shape[1:]), jax.vmap(fn, in_axes=in_axes)(*args))
+        out = jax.vmap(fn, in_axes=in_axes, axis_name=axis_name)(*args)
+        return jax.tree.map(lambda x: x.reshape(shape + x.shape[1:]), out)
 
     return flat_fn
+
+
+def flat_local_phase(client: ClientFns, lead: int) -> Callable:
+    """`client.local_phase` over `lead` leading axes as one vmap, whose clients skip the MJX tasks'
+    resets together on steps where none of them is done (`DynamicEnv.step`'s `reset_axis`)."""
+    local = functools.partial(client.local_phase, reset_axis=RESET_AXIS)
+    return vmap_flat(local, (0, None), lead, axis_name=RESET_AXIS)
 
 
 def make_federation(config: Config, env: DynamicEnv, strategy: Strategy) -> Federation:
@@ -95,13 +109,17 @@ def make_federation(config: Config, env: DynamicEnv, strategy: Strategy) -> Fede
     def eval_one(actor, centre, key, like):
         return evaluate(client.td3, env, actor, centre, key, config.env.eval_episodes, like)
 
-    def make_round(lead: int):
-        """The round over `lead` leading axes: 1 = one run's clients, 2 = runs x clients."""
+    def make_round(lead: int, shared_reset: bool):
+        """The round over `lead` leading axes: 1 = one run's clients, 2 = runs x clients. `shared_reset`:
+        the clients' env steps share one reset conditional. Not for `round`: under an outer vmap over runs
+        the conditional becomes a select (no saving), and with the clients sharded its predicate would be
+        an all-reduce on every env step."""
         per_run = (lambda f: f) if lead == 1 else jax.vmap
+        local = flat_local_phase(client, lead) if shared_reset else vmap_flat(client.local_phase, (0, None), lead)
 
         def round_fn(state: FedState, round_index: jax.Array) -> tuple[FedState, dict]:
             t0 = round_index * n_local
-            clients, train = vmap_flat(client.local_phase, (0, None), lead)(state.clients, t0)
+            clients, train = local(state.clients, t0)
             clients, server, actors, comm = per_run(exchange)(clients, state.server)
             eval_keys = per_run(lambda key: jax.random.split(jax.random.fold_in(key, round_index), k))(state.key)
             returns = vmap_flat(eval_one, (0, 0, 0, 0), lead)(actors, clients.centre, eval_keys, clients.eval_env)
@@ -110,7 +128,7 @@ def make_federation(config: Config, env: DynamicEnv, strategy: Strategy) -> Fede
 
         return round_fn
 
-    return Federation(client, init, make_round(1), make_round(2))
+    return Federation(client, init, make_round(1, shared_reset=False), make_round(2, shared_reset=True))
 
 
 def make_round_fn(config: Config, env: DynamicEnv, strategy: Strategy):

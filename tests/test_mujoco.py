@@ -1,5 +1,6 @@
 """The Brax/MJX MuJoCo tasks. Compiling MJX dominates on CPU, so these touch each task with a handful of
 steps; the per-client physics test compiles one step of one task."""
+import dataclasses
 import json
 
 import chex
@@ -75,3 +76,40 @@ def test_fast_solver_is_brax_ant_setting_and_changes_halfcheetah_a_little():
     # contact forces differ enough that velocities do not (BENCHMARKS.md: an opt-in, not the default)
     assert np.max(np.abs(a[:8] - b[:8])) < 0.05
     assert np.max(np.abs(a[8:] - b[8:])) > 0.1
+
+
+def test_clients_stepping_together_reset_only_on_steps_where_one_is_done():
+    """With `reset_axis`, the MJX reset runs under one conditional for the vmapped clients: only on steps
+    where some client's episode ended, with the same values as the per-client reset on every step."""
+    calls = []
+
+    def counted_reset(key, params):
+        jax.debug.callback(lambda: calls.append(1))  # once per executed (batched) reset
+        return hopper.reset(key, params)
+
+    hopper = envs.TASKS["hopper"]
+    env = DynamicEnv(dataclasses.replace(hopper, reset=counted_reset), spread=0.3, varied=("mass",))
+    n, steps = 3, 40
+
+    def rollout(axis):
+        kc, kr, ks, ka = jax.random.split(jax.random.key(0), 4)
+        centres = jax.vmap(env.sample_centre)(jax.random.split(kc, n))
+        state = jax.vmap(env.reset)(jax.random.split(kr, n), centres)
+        actions = jax.random.uniform(ka, (steps, n, env.act_dim), minval=-1, maxval=1)
+        step = jax.vmap(lambda k, s, a, c: env.step(k, s, a, c, reset_axis=axis), axis_name=axis)
+
+        def body(s, xs):
+            s, res = step(jax.random.split(xs[0], n), s, xs[1], centres)
+            return s, (s, res.terminated | res.truncated)
+
+        return jax.lax.scan(body, state, (jax.random.split(ks, steps), actions))[1]
+
+    shared, done = jax.block_until_ready(jax.jit(rollout, static_argnums=0)("clients"))
+    shared_calls, calls[:] = len(calls), []
+    every, done_every = jax.block_until_ready(jax.jit(rollout, static_argnums=0)(None))
+    done = np.asarray(done)
+    assert 0 < done.any(axis=1).sum() < steps and not done.all(axis=1).any()  # some steps mixed, most none
+    assert shared_calls == 1 + done.any(axis=1).sum()  # the initial reset, then only where one is due
+    assert len(calls) == 1 + steps
+    chex.assert_trees_all_equal(shared, every)
+    np.testing.assert_array_equal(done, done_every)
