@@ -28,7 +28,7 @@ run() {  # run NAME LIMIT CMD...: any command, its log in OUTDIR/NAME.log
   timeout -k 10 "$limit" "$@" 2>&1 | grep -v -e "^Failed to import" -e "settotalmass" -e "warnings.warn" \
     -e "UserWarning" > "$out/$name.log"
   echo "   rc ${PIPESTATUS[0]}"
-  grep -E "run\(s\) x|error|== |matmul" "$out/$name.log"
+  grep -E "run\(s\) x|error|== |matmul|per step" "$out/$name.log"
 }
 py=${PYTHON:-python3}
 
@@ -62,6 +62,8 @@ want xla && xla_ab xla "${LIMIT_XLA:-100}" bench --task pendulum --clients 5,500
 want xla-mjx && xla_ab xla-mjx "${LIMIT_XLA_MJX:-120}" bench --task halfcheetah --clients 5 --steps 50 --repeats 3
 # kernel by kernel: the critic, actor and AM pieces and the full step at K = 500
 want trace && run trace "${LIMIT_TRACE:-200}" $py benchmarks/trace_pieces.py --clients 500 --out "$out/trace.json"
+# the MJX tasks' env step with every client resetting on every step against the shared reset conditional
+want reset && run reset "${LIMIT_RESET:-200}" $py benchmarks/shared_reset.py --tasks halfcheetah,hopper --batches 5,500
 # halfcheetah (MJX, Brax's solver): the full method at K = 5, 50, 500 beside SB3 on the same task
 want halfcheetah && step halfcheetah "${LIMIT_HALFCHEETAH:-200}" bench --task halfcheetah --clients 5,50,500 --steps 50 --repeats 3 --peer 1
 # Pendulum at the largest K, beside plain TD3 and SB3, with the piece-by-piece profile at K = 500

@@ -39,7 +39,7 @@ class Task:
     td3_defaults: Mapping[str, float] = field(default_factory=dict)  # per-task learner settings
     # builds what the task needs outside any trace; raises TaskUnavailable with what to install
     prepare: Callable[[], Any] = lambda: None
-    # a reset costs about as much as a step (MJX: a forward pass with its constraint solve), so that a
+    # a reset costs a sizeable share of a step (MJX: a forward pass with its constraint solve), so that a
     # batch of clients is better off skipping it on steps where none of them is done (DynamicEnv.step)
     costly_reset: bool = False
 

@@ -1,13 +1,15 @@
 """`fdrl bench-envs`: environment steps per second and compile time, per task and batch size.
 
 What is timed is what a round runs: `DynamicEnv.step` (physics, per-client parameters, time limit,
-auto-reset, observation noise) vmapped over a batch of client environments and scanned over `steps`
-steps with random actions, in one jitted call. Compile time is `lower + compile` of that call. Each
-figure is the median of `repeats` timed calls after one warm-up call, the device synchronised by
-`block_until_ready`; the spread is (max - min) / median over the repeats.
+auto-reset, observation noise) vmapped over a batch of client environments, which share one reset
+conditional as the unsharded round's clients do, and scanned over `steps` steps with random actions, in
+one jitted call. Compile time is `lower + compile` of that call. Each figure is the median of `repeats`
+timed calls after one warm-up call, the device synchronised by `block_until_ready`; the spread is
+(max - min) / median over the repeats.
 """
 from __future__ import annotations
 
+import functools
 import itertools
 import json
 import time
@@ -18,10 +20,15 @@ import jax.numpy as jnp
 
 import envs
 from fdrl_jax.config import EnvConfig
+from fdrl_jax.round import RESET_AXIS
 from experiments.timing import median_spread, timed_calls
 
 
-def make_stepper(env: envs.DynamicEnv, batch: int, steps: int):
+def make_stepper(env: envs.DynamicEnv, batch: int, steps: int, shared_reset: bool = True):
+    """`shared_reset=False`: every client resets on every step, selected where done (DynamicEnv.step)."""
+    axis = RESET_AXIS if shared_reset else None
+    step = jax.vmap(functools.partial(env.step, reset_axis=axis), axis_name=axis)
+
     def run(key):
         k_centre, k_reset, k_steps = jax.random.split(key, 3)
         centres = jax.vmap(env.sample_centre)(jax.random.split(k_centre, batch))
@@ -31,11 +38,13 @@ def make_stepper(env: envs.DynamicEnv, batch: int, steps: int):
             state, total = carry
             k_act, k_env = jax.random.split(k)
             actions = jax.random.uniform(k_act, (batch, env.act_dim), minval=-env.max_action, maxval=env.max_action)
-            state, res = jax.vmap(env.step)(jax.random.split(k_env, batch), state, actions, centres)
+            state, res = step(jax.random.split(k_env, batch), state, actions, centres)
             return (state, total + jnp.sum(res.reward)), None
 
         (state, total), _ = jax.lax.scan(body, (state, jnp.zeros(())), jax.random.split(k_steps, steps))
-        return total
+        # the final states too, as a round keeps them: with only the rewards live, XLA drops what they do
+        # not read (most of a reset's MJX forward pass) and the step looks cheaper than in a round
+        return total, state
 
     return run
 

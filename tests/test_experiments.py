@@ -169,6 +169,19 @@ def test_bench_counts_updates_and_bytes_per_client(capsys):
     assert "method: unknown method 'nope'" in capsys.readouterr().err
 
 
+def test_bench_envs_writes_one_row_per_task_and_batch(tmp_path):
+    out = tmp_path / "envs.json"
+    argv = ["bench-envs", "--tasks", "pendulum,cartpole", "--batches", "2,3", "--steps", "4", "--repeats", "2",
+            "--out", str(out)]
+    assert main(argv) == 0
+    rows = json.loads(out.read_text())
+    assert [(r["task"], r["batch"], r["steps"]) for r in rows] == [
+        ("pendulum", 2, 40), ("pendulum", 3, 40), ("cartpole", 2, 40), ("cartpole", 3, 40)]  # classic: 10x steps
+    for r in rows:
+        assert r["env_steps_per_s"] == pytest.approx(r["batch"] * r["steps"] / r["median_s"])
+        assert r["step_ms"] == pytest.approx(1e3 * r["median_s"] / r["steps"]) and r["compile_s"] > 0
+
+
 def test_bench_reports_a_client_count_too_large_for_the_device_and_skips_larger_ones(tmp_path, capsys, monkeypatch):
     limits = iter([None, 1])  # K = 2 fits (no limit known); K = 20 meets a 1-byte device
     monkeypatch.setattr(memory, "device_memory_limit", lambda: next(limits))
