@@ -6,14 +6,14 @@ steps where none is done (`reset_axis`, what the unsharded round and `fdrl bench
 
 Both programs step the same environments with the same random actions (`experiments.bench_envs`); the
 script checks that their returns agree, then times them in alternation, one call each per repeat after a
-warm-up, so that both see the same machine load. Prints ms per step and the ratio. From a fresh reset,
+warm-up, so that both see the same machine load. Prints the median ms per step, its spread ((max - min) /
+median over the repeats) and the ratio of the medians. From a fresh reset,
 halfcheetah (no termination) ends no episode within 1,000 steps: the best case; hopper falls within
 tens of steps under random actions, often on different steps for different clients.
 """
 from __future__ import annotations
 
 import argparse
-import statistics
 import time
 
 import jax
@@ -21,6 +21,7 @@ import numpy as np
 
 import envs
 from experiments.bench_envs import make_stepper
+from experiments.timing import median_spread
 from fdrl_jax.config import EnvConfig
 
 
@@ -36,9 +37,9 @@ def compare(task: str, batch: int, steps: int, repeats: int) -> dict:
             t0 = time.perf_counter()
             jax.block_until_ready(f(jax.random.key(i + 1)))
             times[shared].append(time.perf_counter() - t0)
-    ms = {shared: 1e3 * statistics.median(t) / steps for shared, t in times.items()}
-    return {"task": task, "batch": batch, "per_client_ms": ms[False], "shared_ms": ms[True],
-            "ratio": ms[False] / ms[True]}
+    (every, every_spread), (shared, shared_spread) = (median_spread(times[s]) for s in (False, True))
+    return {"task": task, "batch": batch, "per_client_ms": 1e3 * every / steps, "per_client_spread": every_spread,
+            "shared_ms": 1e3 * shared / steps, "shared_spread": shared_spread, "ratio": every / shared}
 
 
 def main() -> None:
@@ -52,8 +53,9 @@ def main() -> None:
     for task in args.tasks.split(","):
         for batch in (int(b) for b in args.batches.split(",")):
             r = compare(task, batch, args.steps, args.repeats)
-            print(f"{task:>12} batch {batch:5d}: every step {r['per_client_ms']:8.3f} ms, shared "
-                  f"{r['shared_ms']:8.3f} ms per step: {r['ratio']:.2f}x")
+            print(f"{task:>12} batch {batch:5d}: every step {r['per_client_ms']:8.3f} ms "
+                  f"(spread {r['per_client_spread']:.0%}), shared {r['shared_ms']:8.3f} ms "
+                  f"(spread {r['shared_spread']:.0%}) per step: {r['ratio']:.2f}x")
 
 
 if __name__ == "__main__":

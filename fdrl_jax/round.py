@@ -42,7 +42,10 @@ class Federation(NamedTuple):
     runs_round: Callable[[FedState, jax.Array], tuple[FedState, dict]]
 
 
-RESET_AXIS = "clients"  # the flat axis of clients whose env steps share one reset conditional
+# The flat axis of clients whose env steps share one reset conditional. JAX keys its trace caches on the
+# named axes in scope, so evaluation runs under the same name: MJX's inner jits (envs/mujoco.py) are then
+# traced once for both (unnamed, evaluation would trace each again: 2-3 s of a MuJoCo round's trace).
+CLIENTS_AXIS = "clients"
 
 
 def vmap_flat(fn: Callable, in_axes: tuple, lead: int, axis_name: str | None = None) -> Callable:
@@ -69,8 +72,8 @@ def vmap_flat(fn: Callable, in_axes: tuple, lead: int, axis_name: str | None = N
 def flat_local_phase(client: ClientFns, lead: int) -> Callable:
     """`client.local_phase` over `lead` leading axes as one vmap, whose clients skip the MJX tasks'
     resets together on steps where none of them is done (`DynamicEnv.step`'s `reset_axis`)."""
-    local = functools.partial(client.local_phase, reset_axis=RESET_AXIS)
-    return vmap_flat(local, (0, None), lead, axis_name=RESET_AXIS)
+    local = functools.partial(client.local_phase, reset_axis=CLIENTS_AXIS)
+    return vmap_flat(local, (0, None), lead, axis_name=CLIENTS_AXIS)
 
 
 def make_federation(config: Config, env: DynamicEnv, strategy: Strategy) -> Federation:
@@ -116,13 +119,15 @@ def make_federation(config: Config, env: DynamicEnv, strategy: Strategy) -> Fede
         an all-reduce on every env step."""
         per_run = (lambda f: f) if lead == 1 else jax.vmap
         local = flat_local_phase(client, lead) if shared_reset else vmap_flat(client.local_phase, (0, None), lead)
+        eval_axis = CLIENTS_AXIS if shared_reset else None
 
         def round_fn(state: FedState, round_index: jax.Array) -> tuple[FedState, dict]:
             t0 = round_index * n_local
             clients, train = local(state.clients, t0)
             clients, server, actors, comm = per_run(exchange)(clients, state.server)
             eval_keys = per_run(lambda key: jax.random.split(jax.random.fold_in(key, round_index), k))(state.key)
-            returns = vmap_flat(eval_one, (0, 0, 0, 0), lead)(actors, clients.centre, eval_keys, clients.eval_env)
+            returns = vmap_flat(eval_one, (0, 0, 0, 0), lead, eval_axis)(actors, clients.centre, eval_keys,
+                                                                          clients.eval_env)
             metrics = {"eval_return": returns, **train, **comm}  # (K,) each, after any runs axis
             return FedState(clients, server, state.key), metrics
 

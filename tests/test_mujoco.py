@@ -13,6 +13,10 @@ import envs
 from envs import DynamicEnv
 from envs.mujoco import SPECS, brax_env
 from experiments.cli import main
+from fdrl_jax.config import TD3Config
+from fdrl_jax.round import make_federation
+from fdrl_jax.strategies import make_strategy
+from tests.helpers import small_config
 
 
 def test_declared_sizes_match_brax():
@@ -113,3 +117,27 @@ def test_clients_stepping_together_reset_only_on_steps_where_one_is_done():
     assert len(calls) == 1 + steps
     chex.assert_trees_all_equal(shared, every)
     np.testing.assert_array_equal(done, done_every)
+
+
+def test_runs_round_traces_each_mjx_function_once():
+    """JAX keys its trace caches on the named axes in scope: the round's evaluation runs under the local
+    phase's clients axis name, so the MJX step and reset (inner jits) are traced once for both, not again
+    for the evaluation (2-3 s of a MuJoCo round's trace on CPU)."""
+    traced = {"reset": 0, "step": 0}
+    hopper = envs.TASKS["hopper"]
+
+    def counting(name, fn):
+        def traced_fn(*args):
+            traced[name] += 1  # Python runs only while tracing
+            return fn(*args)
+        return jax.jit(traced_fn)  # fresh jits: nothing cached from other tests
+
+    task = dataclasses.replace(hopper, reset=counting("reset", hopper.reset), step=counting("step", hopper.step))
+    config = small_config(task="hopper", clients=2, local_steps=3, td3=TD3Config(hidden=8, batch_size=4, warmup_steps=2))
+    env = DynamicEnv(task)
+    fed = make_federation(config, env, make_strategy(config, env))
+    state = jax.eval_shape(jax.vmap(fed.init), jax.random.split(jax.random.key(0), 2))  # 2 runs
+    before = dict(traced)
+    jax.eval_shape(fed.runs_round, state, jnp.int32(0))
+    assert before == {"reset": 1, "step": 0}  # init's reset (its vmaps are unnamed)
+    assert traced == {"reset": 2, "step": 1}  # the round's: the local phase and evaluation share them
