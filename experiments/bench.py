@@ -64,7 +64,7 @@ def bench_updates(config: Config, clients: int, seeds: int = 1, steps: int = 100
         return out, metrics["critic_loss"]
 
     def make_state(keys):
-        return jax.vmap(fed.init)(keys).clients
+        return (fed.runs_init(keys) if devices is None else jax.vmap(fed.init)(keys)).clients
 
     keys = jax.random.split(jax.random.key(config.seed), seeds)
     abstract = jax.eval_shape(make_state, keys)  # compiled, and checked to fit, before any state is made

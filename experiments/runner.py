@@ -264,8 +264,9 @@ def plan_group(group: list[Cell], out_root: str | Path, *, force: bool = False, 
         init_args += (jnp.asarray(np.concatenate([np.full(c.config.seeds, c.config.env.obs_noise, np.float32)
                                                   for c, _ in todo])),)
     chunk_fn = make_chunk_fn(fed.round, chunk_rounds, config.rounds, None if mesh else fed.runs_round)
-    chunk, init, shardings = sharding.jit_sharded(chunk_fn, jax.vmap(fed.init), init_args, mesh)
-    abstract = jax.eval_shape(jax.vmap(fed.init), *init_args)
+    init_fn = jax.vmap(fed.init) if mesh else fed.runs_init  # the same values; see Federation
+    chunk, init, shardings = sharding.jit_sharded(chunk_fn, init_fn, init_args, mesh)
+    abstract = jax.eval_shape(init_fn, *init_args)
     return Plan(group, todo, env, strategy, fed, chunk, init_args, init, shardings, abstract)
 
 

@@ -5,7 +5,8 @@ that, for all clients at once (vmapped leading axis), runs N_c local env steps w
 drop/grow on schedule, upload, aggregation (+ top-k pruning under ST), broadcast, evaluation of the
 global model on every client's environment, and communication accounting.
 `Federation.runs_round` is the same round over a leading runs axis (seeds, batched cells), with the
-per-client work vmapped once over runs x clients, whose env steps share one reset conditional.
+per-client work vmapped once over runs x clients, whose env steps share one reset conditional;
+`Federation.runs_init` makes its initial state the same way.
 `make_chunk_fn` scans a chunk of rounds of all runs into one call; the caller jits.
 """
 from __future__ import annotations
@@ -40,11 +41,14 @@ class Federation(NamedTuple):
     round: Callable[[FedState, jax.Array], tuple[FedState, dict]]
     # `round` over a leading runs axis, per-client work on one flat axis (for state on one device)
     runs_round: Callable[[FedState, jax.Array], tuple[FedState, dict]]
+    # `init` over a leading runs axis (`jax.vmap(init)`'s values), the clients' on the same flat axis
+    runs_init: Callable[..., FedState]
 
 
 # The flat axis of clients whose env steps share one reset conditional. JAX keys its trace caches on the
-# named axes in scope, so evaluation runs under the same name: MJX's inner jits (envs/mujoco.py) are then
-# traced once for both (unnamed, evaluation would trace each again: 2-3 s of a MuJoCo round's trace).
+# named axes in scope, so evaluation and `runs_init` run under the same name: MJX's inner jits
+# (envs/mujoco.py) are then traced once for all three (unnamed, evaluation alone traced each again:
+# 2-3 s of a MuJoCo round's trace on CPU).
 CLIENTS_AXIS = "clients"
 
 
@@ -91,6 +95,23 @@ def make_federation(config: Config, env: DynamicEnv, strategy: Strategy) -> Fede
         clients = strategy.init_clients(clients)
         return FedState(clients, strategy.init_server(clients), k_run)
 
+    def runs_init(keys: jax.Array, obs_noise: jax.Array | None = None) -> FedState:
+        """`jax.vmap(init)(keys, obs_noise)`, the clients made on one flat runs x clients axis under the
+        local phase's axis name: the MJX reset of their first episodes is then traced once for the
+        initial state and the round (JAX keys its trace caches on the named axes), and batched once."""
+        runs = keys.shape[0]
+        split = jax.vmap(lambda key: jax.random.split(key, 4))(keys)
+        k_weights, k_clients, k_centres, k_run = (split[:, i] for i in range(4))
+        per_client = jax.vmap(lambda key: jax.random.split(key, k))
+        args = (jnp.broadcast_to(k_weights[:, None], (runs, k)), per_client(k_clients), per_client(k_centres))
+        if obs_noise is None:
+            clients = vmap_flat(lambda *a: client.init(*a, None), (0, 0, 0), 2, CLIENTS_AXIS)(*args)
+        else:
+            noise = jnp.broadcast_to(jnp.asarray(obs_noise)[:, None], (runs, k))
+            clients = vmap_flat(client.init, (0, 0, 0, 0), 2, CLIENTS_AXIS)(*args, noise)
+        clients = jax.vmap(strategy.init_clients)(clients)
+        return FedState(clients, jax.vmap(strategy.init_server)(clients), k_run)
+
     def exchange(clients: ClientState, server):
         """One run's upload, aggregation (+ ST's pruning), broadcast and download; the actors to evaluate."""
         payloads = jax.vmap(strategy.upload, in_axes=(0, None))(clients, server)
@@ -133,7 +154,7 @@ def make_federation(config: Config, env: DynamicEnv, strategy: Strategy) -> Fede
 
         return round_fn
 
-    return Federation(client, init, make_round(1, shared_reset=False), make_round(2, shared_reset=True))
+    return Federation(client, init, make_round(1, shared_reset=False), make_round(2, shared_reset=True), runs_init)
 
 
 def make_round_fn(config: Config, env: DynamicEnv, strategy: Strategy):

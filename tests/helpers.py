@@ -37,6 +37,11 @@ def np_mlp(params: dict, masks: dict, x: np.ndarray) -> tuple[np.ndarray, np.nda
     return out, h
 
 
+def key_data(tree):
+    """`tree` with its typed PRNG keys as their raw data, for comparing trees that hold keys."""
+    return jax.tree.map(lambda x: jax.random.key_data(x) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else x, tree)
+
+
 def index(tree, i):
     return jax.tree.map(lambda x: x[i], tree)
 

@@ -120,9 +120,9 @@ def test_clients_stepping_together_reset_only_on_steps_where_one_is_done():
 
 
 def test_runs_round_traces_each_mjx_function_once():
-    """JAX keys its trace caches on the named axes in scope: the round's evaluation runs under the local
-    phase's clients axis name, so the MJX step and reset (inner jits) are traced once for both, not again
-    for the evaluation (2-3 s of a MuJoCo round's trace on CPU)."""
+    """JAX keys its trace caches on the named axes in scope: the initial state and the round's evaluation
+    are made under the local phase's clients axis name, so the MJX step and reset (inner jits) are traced
+    once for all three (each such trace: 1-2 s on CPU)."""
     traced = {"reset": 0, "step": 0}
     hopper = envs.TASKS["hopper"]
 
@@ -136,8 +136,7 @@ def test_runs_round_traces_each_mjx_function_once():
     config = small_config(task="hopper", clients=2, local_steps=3, td3=TD3Config(hidden=8, batch_size=4, warmup_steps=2))
     env = DynamicEnv(task)
     fed = make_federation(config, env, make_strategy(config, env))
-    state = jax.eval_shape(jax.vmap(fed.init), jax.random.split(jax.random.key(0), 2))  # 2 runs
-    before = dict(traced)
+    state = jax.eval_shape(fed.runs_init, jax.random.split(jax.random.key(0), 2))  # 2 runs
+    assert traced == {"reset": 1, "step": 0}
     jax.eval_shape(fed.runs_round, state, jnp.int32(0))
-    assert before == {"reset": 1, "step": 0}  # init's reset (its vmaps are unnamed)
-    assert traced == {"reset": 2, "step": 1}  # the round's: the local phase and evaluation share them
+    assert traced == {"reset": 1, "step": 1}  # the local phase and evaluation reuse the initial reset's trace

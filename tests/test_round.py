@@ -1,5 +1,7 @@
+import dataclasses
 import re
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -11,7 +13,7 @@ from fdrl_jax.communication import payload_bytes
 from fdrl_jax.config import SparseConfig, TD3Config
 from fdrl_jax.round import make_chunk_fn, make_federation
 from fdrl_jax.strategies import average_network, make_strategy
-from tests.helpers import compiled_local_phase, copied_bytes, hlo_computations, make_env, small_config
+from tests.helpers import compiled_local_phase, copied_bytes, hlo_computations, key_data, make_env, small_config
 
 
 def test_fedavg_of_hand_made_client_pytrees():
@@ -131,6 +133,17 @@ def test_runs_round_on_one_flat_axis_equals_the_round_vmapped_over_runs():
     assert not np.allclose(flat["eval_return"][0], flat["eval_return"][1])  # the runs stayed apart
 
 
+@pytest.mark.parametrize("method,st,am", [("QAvg", True, True), ("FedKL", False, False)])
+def test_runs_init_equals_init_vmapped_over_runs(method, st, am):
+    config = small_config(method=method, st=st, am=am)
+    env = dataclasses.replace(make_env(config), noise_leaf=True)  # psi per run, as batched cells have it
+    fed = make_federation(config, env, make_strategy(config, env))
+    keys, noise = jax.random.split(jax.random.key(3), 2), jnp.array([0.1, 0.3])
+    nested = jax.jit(jax.vmap(fed.init))(keys, noise)
+    chex.assert_trees_all_equal(key_data(jax.jit(fed.runs_init)(keys, noise)), key_data(nested))
+    assert not np.array_equal(nested.clients.centre["obs_noise"][0], nested.clients.centre["obs_noise"][1])
+
+
 @pytest.mark.slow
 def test_end_to_end_learning_improves_return():
     config = small_config(
@@ -165,8 +178,6 @@ def test_local_phase_in_segments_equals_scanning_the_step():
             mean = np.where(n > 0, (np.asarray(per_step[name]) * np.asarray(per_step[name + "_n"])).sum(1), 0.0)
             np.testing.assert_allclose(np.asarray(metrics[name]), mean / np.maximum(n, 1), rtol=1e-6)
             np.testing.assert_array_equal(np.asarray(metrics[name + "_n"]), n)
-    key_data = lambda s: jax.tree.map(
-        lambda x: jax.random.key_data(x) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else x, s)
     for x, y in zip(jax.tree.leaves(key_data(a)), jax.tree.leaves(key_data(b))):
         if jnp.issubdtype(x.dtype, jnp.floating):  # the two programs fuse differently: equal to an ulp or so
             np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-9)
