@@ -85,13 +85,16 @@ def make_federation(config: Config, env: DynamicEnv, strategy: Strategy) -> Fede
     n_local = local_steps(config)
     k = config.clients
 
+    def run_keys(key: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+        """(the shared weights' key, the clients' keys (K,), their centres' keys (K,), the run's key)."""
+        k_weights, k_clients, k_centres, k_run = jax.random.split(key, 4)
+        return k_weights, jax.random.split(k_clients, k), jax.random.split(k_centres, k), k_run
+
     def init(key: jax.Array, obs_noise: jax.Array | None = None) -> FedState:
         """One run: shared initial weights (the server's model), per-client masks, physics and streams.
         `obs_noise`: the run's psi when the env keeps it as a leaf (`DynamicEnv.noise_leaf`)."""
-        k_weights, k_clients, k_centres, k_run = jax.random.split(key, 4)
-        clients = jax.vmap(client.init, in_axes=(None, 0, 0, None))(
-            k_weights, jax.random.split(k_clients, k), jax.random.split(k_centres, k), obs_noise
-        )
+        k_weights, k_clients, k_centres, k_run = run_keys(key)
+        clients = jax.vmap(client.init, in_axes=(None, 0, 0, None))(k_weights, k_clients, k_centres, obs_noise)
         clients = strategy.init_clients(clients)
         return FedState(clients, strategy.init_server(clients), k_run)
 
@@ -99,16 +102,13 @@ def make_federation(config: Config, env: DynamicEnv, strategy: Strategy) -> Fede
         """`jax.vmap(init)(keys, obs_noise)`, the clients made on one flat runs x clients axis under the
         local phase's axis name: the MJX reset of their first episodes is then traced once for the
         initial state and the round (JAX keys its trace caches on the named axes), and batched once."""
-        runs = keys.shape[0]
-        split = jax.vmap(lambda key: jax.random.split(key, 4))(keys)
-        k_weights, k_clients, k_centres, k_run = (split[:, i] for i in range(4))
-        per_client = jax.vmap(lambda key: jax.random.split(key, k))
-        args = (jnp.broadcast_to(k_weights[:, None], (runs, k)), per_client(k_clients), per_client(k_centres))
+        k_weights, k_clients, k_centres, k_run = jax.vmap(run_keys)(keys)
+        per_client = lambda x: jnp.broadcast_to(x[:, None], k_clients.shape[:2] + x.shape[1:])
+        args = (per_client(k_weights), k_clients, k_centres)
         if obs_noise is None:
             clients = vmap_flat(lambda *a: client.init(*a, None), (0, 0, 0), 2, CLIENTS_AXIS)(*args)
         else:
-            noise = jnp.broadcast_to(jnp.asarray(obs_noise)[:, None], (runs, k))
-            clients = vmap_flat(client.init, (0, 0, 0, 0), 2, CLIENTS_AXIS)(*args, noise)
+            clients = vmap_flat(client.init, (0, 0, 0, 0), 2, CLIENTS_AXIS)(*args, per_client(jnp.asarray(obs_noise)))
         clients = jax.vmap(strategy.init_clients)(clients)
         return FedState(clients, jax.vmap(strategy.init_server)(clients), k_run)
 
