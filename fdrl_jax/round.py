@@ -45,21 +45,21 @@ class Federation(NamedTuple):
     runs_init: Callable[..., FedState]
 
 
-# The flat axis of clients whose env steps share one reset conditional. JAX keys its trace caches on the
-# named axes in scope, so evaluation and `runs_init` run under the same name: MJX's inner jits
-# (envs/mujoco.py) are then traced once for all three (unnamed, evaluation alone traced each again:
-# 2-3 s of a MuJoCo round's trace on CPU).
+# The name of every per-client vmap (`vmap_flat`), which the shared reset conditional's `lax.psum` needs.
+# JAX keys its trace caches on the named axes in scope, so a name on one vmap and not on another would
+# trace MJX's inner jits (envs/mujoco.py) once more for each (1.5 s per trace of a MuJoCo round on CPU).
 CLIENTS_AXIS = "clients"
 
 
-def vmap_flat(fn: Callable, in_axes: tuple, lead: int, axis_name: str | None = None) -> Callable:
+def vmap_flat(fn: Callable, in_axes: tuple, lead: int) -> Callable:
     """`fn` vmapped over the `lead` leading axes of its batched arguments (in_axes 0), as ONE vmap over
-    their flattened product, outputs reshaped back. Nested vmaps batch `fn`'s jaxpr (its while loops:
-    MJX's solver, the local phase's segments) once per level; flattened, the runs x clients round traces
-    in about 60% of the time. The reshapes are free on one device; a clients axis sharded over devices
-    cannot be merged with the runs axis in front of it, so the sharded round keeps nested vmaps."""
+    their flattened product, named `CLIENTS_AXIS`, outputs reshaped back. Nested vmaps batch `fn`'s jaxpr
+    (its while loops: MJX's solver, the local phase's segments) once per level; flattened, the runs x
+    clients round traces in about 60% of the time. The reshapes are free on one device; a clients axis
+    sharded over devices cannot be merged with the runs axis in front of it, so the sharded round keeps
+    nested vmaps."""
     if lead == 1:
-        return jax.vmap(fn, in_axes=in_axes, axis_name=axis_name)
+        return jax.vmap(fn, in_axes=in_axes, axis_name=CLIENTS_AXIS)
 
     def flat_fn(*args):
         batched = [a for a, ax in zip(args, in_axes) if ax == 0]
@@ -67,7 +67,7 @@ def vmap_flat(fn: Callable, in_axes: tuple, lead: int, axis_name: str | None = N
         n = math.prod(shape)
         flat = lambda x: x.reshape((n,) + x.shape[lead:])
         args = [jax.tree.map(flat, a) if ax == 0 else a for a, ax in zip(args, in_axes)]
-        out = jax.vmap(fn, in_axes=in_axes, axis_name=axis_name)(*args)
+        out = jax.vmap(fn, in_axes=in_axes, axis_name=CLIENTS_AXIS)(*args)
         return jax.tree.map(lambda x: x.reshape(shape + x.shape[1:]), out)
 
     return flat_fn
@@ -76,8 +76,7 @@ def vmap_flat(fn: Callable, in_axes: tuple, lead: int, axis_name: str | None = N
 def flat_local_phase(client: ClientFns, lead: int) -> Callable:
     """`client.local_phase` over `lead` leading axes as one vmap, whose clients skip the MJX tasks'
     resets together on steps where none of them is done (`DynamicEnv.step`'s `reset_axis`)."""
-    local = functools.partial(client.local_phase, reset_axis=CLIENTS_AXIS)
-    return vmap_flat(local, (0, None), lead, axis_name=CLIENTS_AXIS)
+    return vmap_flat(functools.partial(client.local_phase, reset_axis=CLIENTS_AXIS), (0, None), lead)
 
 
 def make_federation(config: Config, env: DynamicEnv, strategy: Strategy) -> Federation:
@@ -94,21 +93,18 @@ def make_federation(config: Config, env: DynamicEnv, strategy: Strategy) -> Fede
         """One run: shared initial weights (the server's model), per-client masks, physics and streams.
         `obs_noise`: the run's psi when the env keeps it as a leaf (`DynamicEnv.noise_leaf`)."""
         k_weights, k_clients, k_centres, k_run = run_keys(key)
-        clients = jax.vmap(client.init, in_axes=(None, 0, 0, None))(k_weights, k_clients, k_centres, obs_noise)
+        clients = vmap_flat(client.init, (None, 0, 0, None), 1)(k_weights, k_clients, k_centres, obs_noise)
         clients = strategy.init_clients(clients)
         return FedState(clients, strategy.init_server(clients), k_run)
 
     def runs_init(keys: jax.Array, obs_noise: jax.Array | None = None) -> FedState:
-        """`jax.vmap(init)(keys, obs_noise)`, the clients made on one flat runs x clients axis under the
-        local phase's axis name: the MJX reset of their first episodes is then traced once for the
-        initial state and the round (JAX keys its trace caches on the named axes), and batched once."""
+        """`jax.vmap(init)(keys, obs_noise)`, the clients made on one flat runs x clients axis, as the
+        runs round has them: the MJX reset of their first episodes is batched once, and traced once for
+        the initial state and the round."""
         k_weights, k_clients, k_centres, k_run = jax.vmap(run_keys)(keys)
         per_client = lambda x: jnp.broadcast_to(x[:, None], k_clients.shape[:2] + x.shape[1:])
-        args = (per_client(k_weights), k_clients, k_centres)
-        if obs_noise is None:
-            clients = vmap_flat(lambda *a: client.init(*a, None), (0, 0, 0), 2, CLIENTS_AXIS)(*args)
-        else:
-            clients = vmap_flat(client.init, (0, 0, 0, 0), 2, CLIENTS_AXIS)(*args, per_client(jnp.asarray(obs_noise)))
+        noise, noise_axis = (None, None) if obs_noise is None else (per_client(jnp.asarray(obs_noise)), 0)
+        clients = vmap_flat(client.init, (0, 0, 0, noise_axis), 2)(per_client(k_weights), k_clients, k_centres, noise)
         clients = jax.vmap(strategy.init_clients)(clients)
         return FedState(clients, jax.vmap(strategy.init_server)(clients), k_run)
 
@@ -140,15 +136,13 @@ def make_federation(config: Config, env: DynamicEnv, strategy: Strategy) -> Fede
         an all-reduce on every env step."""
         per_run = (lambda f: f) if lead == 1 else jax.vmap
         local = flat_local_phase(client, lead) if shared_reset else vmap_flat(client.local_phase, (0, None), lead)
-        eval_axis = CLIENTS_AXIS if shared_reset else None
 
         def round_fn(state: FedState, round_index: jax.Array) -> tuple[FedState, dict]:
             t0 = round_index * n_local
             clients, train = local(state.clients, t0)
             clients, server, actors, comm = per_run(exchange)(clients, state.server)
             eval_keys = per_run(lambda key: jax.random.split(jax.random.fold_in(key, round_index), k))(state.key)
-            returns = vmap_flat(eval_one, (0, 0, 0, 0), lead, eval_axis)(actors, clients.centre, eval_keys,
-                                                                          clients.eval_env)
+            returns = vmap_flat(eval_one, (0, 0, 0, 0), lead)(actors, clients.centre, eval_keys, clients.eval_env)
             metrics = {"eval_return": returns, **train, **comm}  # (K,) each, after any runs axis
             return FedState(clients, server, state.key), metrics
 
