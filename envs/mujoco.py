@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import logging
 
 import jax
 
@@ -50,7 +51,7 @@ def brax_env(name: str, backend: str = "mjx", solver: str = "brax"):
     # built concretely even when first asked for inside a trace: it is cached and outlives that trace
     if solver not in SOLVERS:
         raise ValueError(f"env.solver: got {solver!r}; allowed: {', '.join(SOLVERS)}")
-    with jax.ensure_compile_time_eval():
+    with jax.ensure_compile_time_eval(), _mujoco_warnings_logged():
         env = envs.get_environment(SPECS[name][0], backend=backend)
         if solver == "fast" and backend == "mjx":
             import mujoco
@@ -59,6 +60,22 @@ def brax_env(name: str, backend: str = "mjx", solver: str = "brax"):
                 "opt.solver": mujoco.mjtSolver.mjSOL_NEWTON, "opt.iterations": 1, "opt.ls_iterations": 4,
             })
         return env
+
+
+@contextlib.contextmanager
+def _mujoco_warnings_logged():
+    """MuJoCo's compiler warnings go to this module's logger, not to MUJOCO_LOG.TXT in the working
+    directory (MuJoCo's default, which left that file beside every halfcheetah run: Brax's own model
+    sets a deprecated attribute, nothing a user can act on). The previous handler is restored."""
+    import mujoco
+
+    log = logging.getLogger(__name__)
+    old = mujoco.get_mju_user_warning()
+    mujoco.set_mju_user_warning(lambda message: log.info("MuJoCo: %s", message))
+    try:
+        yield
+    finally:
+        mujoco.set_mju_user_warning(old)
 
 
 def scaled_system(sys, params):

@@ -2,6 +2,7 @@
 steps; the per-client physics test compiles one step of one task."""
 import dataclasses
 import json
+import logging
 
 import chex
 import jax
@@ -24,6 +25,17 @@ def test_declared_sizes_match_brax():
         env = brax_env(name)
         state = jax.eval_shape(env.reset, jax.random.key(0))
         assert (state.obs.shape, env.action_size) == ((obs_dim,), act_dim), name
+
+
+def test_mujoco_warnings_are_logged_not_written_to_the_working_directory(tmp_path, monkeypatch, caplog):
+    import mujoco
+
+    monkeypatch.chdir(tmp_path)
+    with caplog.at_level(logging.INFO, logger="envs.mujoco"):
+        brax_env.__wrapped__("halfcheetah")  # Brax's model sets the deprecated settotalmass
+    assert any("settotalmass" in r.getMessage() for r in caplog.records)
+    assert list(tmp_path.iterdir()) == []
+    assert mujoco.get_mju_user_warning() is None  # MuJoCo's own handler is back
 
 
 def test_per_client_physics_changes_dynamics_without_a_retrace():
