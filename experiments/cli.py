@@ -95,16 +95,16 @@ def _parser() -> OneLineParser:
     learner.add_argument("--method", default="Ours+QAvg")
     learner.add_argument("--clients", type=_positive_ints, default="5,50,500", help="comma list (default: 5,50,500)")
     learner.add_argument("--seeds", type=_positive_ints, default="1", help="comma list of batched seeds (default: 1)")
-    learner.add_argument("--steps", type=_positive_ints, default="100", help="local steps per timed call")
-    learner.add_argument("--repeats", type=_positive_ints, default="5", help="timed calls (default: 5)")
-    learner.add_argument("--hidden", type=_positive_ints, default="256", help="network width (default: 256)")
-    learner.add_argument("--batch-size", type=_positive_ints, default="256", help="minibatch (default: 256)")
+    learner.add_argument("--steps", type=_positive_int, default=100, help="local steps per timed call")
+    learner.add_argument("--repeats", type=_positive_int, default=5, help="timed calls (default: 5)")
+    learner.add_argument("--hidden", type=_positive_int, default=256, help="network width (default: 256)")
+    learner.add_argument("--batch-size", type=_positive_int, default=256, help="minibatch (default: 256)")
     learner.add_argument("--plain", action="store_true", help="also time plain TD3 (no ST, no AM), side by side")
     learner.add_argument("--solver", choices=["brax", "fast"], default="brax",
                          help="MJX solver settings of the MuJoCo tasks (envs/mujoco.py: SOLVERS; default: brax)")
-    learner.add_argument("--peer", type=int, default=0, metavar="N",
+    learner.add_argument("--peer", type=_non_negative_int, default=0, metavar="N",
                          help="also time stable-baselines3's TD3, N agents one after another (the bench extra)")
-    learner.add_argument("--peer-steps", type=_positive_ints, default="1000", help="timed steps per SB3 agent")
+    learner.add_argument("--peer-steps", type=_positive_int, default=1000, help="timed steps per SB3 agent")
     learner.add_argument("--devices", type=_positive_ints, default=None,
                          help="comma list: also time the sharded code path over that many devices")
     learner.add_argument("--pieces", type=_positive_ints, default=None, metavar="K",
@@ -120,9 +120,9 @@ def _parser() -> OneLineParser:
     bench.add_argument("--tasks", type=_names, default="pendulum,cartpole,halfcheetah,hopper,walker2d,ant,humanoid",
                        help="comma list of tasks (default: the classic and MuJoCo tasks)")
     bench.add_argument("--batches", type=_positive_ints, default="5,128,2048", help="comma list (default: 5,128,2048)")
-    bench.add_argument("--steps", type=_positive_ints, default="100",
+    bench.add_argument("--steps", type=_positive_int, default=100,
                        help="steps per timed call for MuJoCo; 10x for the classic tasks (default: 100)")
-    bench.add_argument("--repeats", type=_positive_ints, default="5", help="timed calls (default: 5)")
+    bench.add_argument("--repeats", type=_positive_int, default=5, help="timed calls (default: 5)")
     bench.add_argument("--backend", choices=["mjx", "generalized", "positional", "spring"], default="mjx")
     bench.add_argument("--solver", choices=["brax", "fast"], default="brax",
                        help="MJX solver settings (envs/mujoco.py: SOLVERS; default: brax)")
@@ -183,7 +183,7 @@ def main(argv: list[str] | None = None) -> int:
         from experiments.bench_envs import main_bench
 
         try:
-            main_bench(args["tasks"], args["batches"], args["steps"][0], args["repeats"][0], args["out"], args["backend"],
+            main_bench(args["tasks"], args["batches"], args["steps"], args["repeats"], args["out"], args["backend"],
                        args["solver"])
         except TaskUnavailable as err:
             sys.stderr.write(f"fdrl bench-envs: error: {err}\n")
@@ -194,7 +194,7 @@ def main(argv: list[str] | None = None) -> int:
 
         try:
             config = validate(Config(task=args["task"], method=args["method"], env=EnvConfig(solver=args["solver"]),
-                                     td3=TD3Config(hidden=args["hidden"][0], batch_size=args["batch_size"][0])))
+                                     td3=TD3Config(hidden=args["hidden"], batch_size=args["batch_size"])))
         except ConfigError as err:
             sys.stderr.write(f"fdrl bench: error: {err}\n")
             return 2
@@ -204,8 +204,8 @@ def main(argv: list[str] | None = None) -> int:
         from fdrl_jax.sharding import ShardingError
 
         try:
-            main_bench(config, args["clients"], args["seeds"], args["steps"][0], args["repeats"][0], args["plain"],
-                       args["out"], args["peer"], args["peer_steps"][0], args["devices"],
+            main_bench(config, args["clients"], args["seeds"], args["steps"], args["repeats"], args["plain"],
+                       args["out"], args["peer"], args["peer_steps"], args["devices"],
                        args["pieces"])
         except (TaskUnavailable, PeerUnavailable, ShardingError) as err:
             sys.stderr.write(f"fdrl bench: error: {err}\n")

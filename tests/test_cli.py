@@ -38,6 +38,23 @@ def test_bad_arguments_exit_2_with_one_line(tmp_path, capsys, argv, needle):
     assert not any(tmp_path.iterdir())  # nothing written
 
 
+@pytest.mark.parametrize(
+    "argv,needle",
+    [
+        (["--peer", "-1"], "argument --peer: expected an integer >= 0, got '-1'"),
+        (["--repeats", "3,5"], "argument --repeats: expected an integer >= 1, got '3,5'"),  # one value, not a list
+        (["--steps", "0"], "argument --steps: expected an integer >= 1, got '0'"),
+        (["--clients", "5,0"], "argument --clients: expected positive integers separated by commas, got '5,0'"),
+    ],
+)
+def test_bench_bad_arguments_exit_2_with_one_line(capsys, argv, needle):
+    with pytest.raises(SystemExit) as exc:
+        main(["bench", *argv])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert needle in err and "Traceback" not in err, err
+
+
 def test_paper_labels_parse():
     assert parse_method("Ours+QAvg") == ("qavg", True, True)
     assert parse_method("ST+FedAvg") == ("qavg", True, False)
