@@ -8,6 +8,7 @@ what is allowed; nothing is written before the whole configuration has been vali
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -16,7 +17,8 @@ from experiments.args import OneLineParser, add_dataclass_flags, build_dataclass
 
 
 def _run_control(p: argparse.ArgumentParser, out_default: str | None) -> None:
-    p.add_argument("--out", default=out_default, help=f"folder of the run folders (default: {out_default})")
+    p.add_argument("--out", type=_folder, default=out_default,
+                   help=f"folder of the run folders (default: {out_default})")
     p.add_argument("--no-progress", action="store_true", help="no live progress bar; one line per chunk")
     p.add_argument("--force", action="store_true", help="rerun finished cells and start unfinished ones over")
     p.add_argument("--resume", action="store_true", help="continue unfinished cells from their last checkpoint")
@@ -85,7 +87,7 @@ def _parser() -> OneLineParser:
     _run_control(grid, None)
     report = sub.add_parser("report", help="tables (Markdown, CSV) and learning curves of a folder of runs")
     report.add_argument("folder")
-    report.add_argument("--out", default=None, help="where to write (default: the folder itself)")
+    report.add_argument("--out", type=_folder, default=None, help="where to write (default: the folder itself)")
     report.add_argument("--iqm", action="store_true", help="add the IQM over seeds with 95%% bootstrap intervals")
     report.add_argument("--no-plots", action="store_true")
     learner = sub.add_parser("bench", help="client-updates/s, compile time and memory of the learner",
@@ -110,7 +112,7 @@ def _parser() -> OneLineParser:
     learner.add_argument("--pieces", type=_positive_ints, default=None, metavar="K",
                          help="comma list of client counts at which to also time each piece of the update "
                          "alone: where the time goes (experiments/profile.py)")
-    learner.add_argument("--out", default=None, help="JSON file for the rows")
+    learner.add_argument("--out", type=_json_file, default=None, help="JSON file for the rows")
     bench = sub.add_parser(
         "bench-envs",
         help="environment steps per second and compile time per task and batch size",
@@ -126,7 +128,7 @@ def _parser() -> OneLineParser:
     bench.add_argument("--backend", choices=["mjx", "generalized", "positional", "spring"], default="mjx")
     bench.add_argument("--solver", choices=["brax", "fast"], default="brax",
                        help="MJX solver settings (envs/mujoco.py: SOLVERS; default: brax)")
-    bench.add_argument("--out", default=None, help="JSON file for the rows")
+    bench.add_argument("--out", type=_json_file, default=None, help="JSON file for the rows")
     return parser
 
 
@@ -142,6 +144,31 @@ def _names(text: str) -> list[str]:
 
 def _patterns(text: str) -> list[str]:
     return [t.strip() for t in text.split(",") if t.strip()]
+
+
+def _folder(text: str) -> str:
+    """A folder that exists or can be made: its nearest existing ancestor is a writable folder. Checked
+    before anything runs, so a mistyped --out fails in a line, not after the first chunk."""
+    path = Path(text)
+    existing = next(p for p in (path, *path.parents) if p.exists())
+    if not existing.is_dir():
+        raise argparse.ArgumentTypeError(f"{text!r}: {existing} is a file, not a folder")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise argparse.ArgumentTypeError(f"{text!r}: cannot write in {existing}")
+    return text
+
+
+def _json_file(text: str) -> str:
+    """A file to (over)write, in a folder that exists: the rows are written after each measurement."""
+    path = Path(text)
+    if path.is_dir():
+        raise argparse.ArgumentTypeError(f"{text!r} is a folder; expected a file name such as rows.json")
+    parent = path.parent
+    if not parent.is_dir():
+        raise argparse.ArgumentTypeError(f"{text!r}: folder {parent} does not exist")
+    if not os.access(parent, os.W_OK | os.X_OK) or (path.exists() and not os.access(path, os.W_OK)):
+        raise argparse.ArgumentTypeError(f"{text!r}: cannot write it")
+    return text
 
 
 def _non_negative_int(text: str) -> int:

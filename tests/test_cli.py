@@ -45,14 +45,28 @@ def test_bad_arguments_exit_2_with_one_line(tmp_path, capsys, argv, needle):
         (["--repeats", "3,5"], "argument --repeats: expected an integer >= 1, got '3,5'"),  # one value, not a list
         (["--steps", "0"], "argument --steps: expected an integer >= 1, got '0'"),
         (["--clients", "5,0"], "argument --clients: expected positive integers separated by commas, got '5,0'"),
+        (["--out", "."], "argument --out: '.' is a folder; expected a file name such as rows.json"),
+        (["--out", "missing/rows.json"], "argument --out: 'missing/rows.json': folder missing does not exist"),
     ],
 )
-def test_bench_bad_arguments_exit_2_with_one_line(capsys, argv, needle):
+def test_bench_bad_arguments_exit_2_with_one_line(tmp_path, monkeypatch, capsys, argv, needle):
+    monkeypatch.chdir(tmp_path)
     with pytest.raises(SystemExit) as exc:
         main(["bench", *argv])
     assert exc.value.code == 2
     err = capsys.readouterr().err
     assert needle in err and "Traceback" not in err, err
+
+
+def test_out_that_is_a_file_exits_2_and_leaves_it_alone(tmp_path, capsys):
+    taken = tmp_path / "results.txt"
+    taken.write_text("kept")
+    for argv in (["run", "--out", str(taken)], ["table", "2", "--out", str(taken / "t2")]):
+        with pytest.raises(SystemExit) as exc:
+            main(argv)
+        assert exc.value.code == 2
+        assert f"argument --out: '{argv[-1]}': {taken} is a file, not a folder" in capsys.readouterr().err
+    assert taken.read_text() == "kept" and [p.name for p in tmp_path.iterdir()] == ["results.txt"]
 
 
 def test_paper_labels_parse():
