@@ -14,7 +14,9 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import io
 import logging
+import warnings
 
 import jax
 
@@ -45,7 +47,8 @@ def brax_env(name: str, backend: str = "mjx", solver: str = "brax"):
     if backend not in BACKENDS:
         raise ValueError(f"env.backend: got {backend!r}; allowed: {', '.join(BACKENDS)}")
     try:
-        from brax import envs
+        with _prints_logged():  # mujoco.mjx prints two lines about its optional warp backend on import
+            from brax import envs
     except ImportError as e:  # pragma: no cover - brax is a dependency
         raise TaskUnavailable(name, "needs Brax and MuJoCo MJX: pip install brax mujoco-mjx") from e
     # built concretely even when first asked for inside a trace: it is cached and outlives that trace
@@ -62,18 +65,36 @@ def brax_env(name: str, backend: str = "mjx", solver: str = "brax"):
         return env
 
 
+# What Brax and MuJoCo say while a model is first loaded, none of which a user can act on, goes to this
+# logger (INFO) instead of the run's output.
+_log = logging.getLogger(__name__)
+
+
+@contextlib.contextmanager
+def _prints_logged():
+    printed = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(printed):
+            yield
+    finally:
+        for line in printed.getvalue().splitlines():
+            _log.info(line)
+
+
 @contextlib.contextmanager
 def _mujoco_warnings_logged():
-    """MuJoCo's compiler warnings go to this module's logger, not to MUJOCO_LOG.TXT in the working
-    directory (MuJoCo's default, which left that file beside every halfcheetah run: Brax's own model
-    sets a deprecated attribute, nothing a user can act on). The previous handler is restored."""
+    """MuJoCo's compiler warnings go to the logger, not to MUJOCO_LOG.TXT in the working directory
+    (MuJoCo's default, which left that file beside every halfcheetah run: Brax's own model sets the
+    deprecated settotalmass), and Brax's notice that it is no longer maintained is not shown. The
+    previous handler and warning filters are restored."""
     import mujoco
 
-    log = logging.getLogger(__name__)
     old = mujoco.get_mju_user_warning()
-    mujoco.set_mju_user_warning(lambda message: log.info("MuJoCo: %s", message))
+    mujoco.set_mju_user_warning(lambda message: _log.info("MuJoCo: %s", message))
     try:
-        yield
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", "Brax System, piplines and environments are not actively", UserWarning)
+            yield
     finally:
         mujoco.set_mju_user_warning(old)
 

@@ -2,7 +2,10 @@
 steps; the per-client physics test compiles one step of one task."""
 import dataclasses
 import json
-import logging
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import chex
 import jax
@@ -19,6 +22,8 @@ from fdrl_jax.round import make_federation
 from fdrl_jax.strategies import make_strategy
 from tests.helpers import small_config
 
+ROOT = Path(__file__).resolve().parent.parent
+
 
 def test_declared_sizes_match_brax():
     for name, (_, obs_dim, act_dim) in SPECS.items():
@@ -27,15 +32,20 @@ def test_declared_sizes_match_brax():
         assert (state.obs.shape, env.action_size) == ((obs_dim,), act_dim), name
 
 
-def test_mujoco_warnings_are_logged_not_written_to_the_working_directory(tmp_path, monkeypatch, caplog):
-    import mujoco
-
-    monkeypatch.chdir(tmp_path)
-    with caplog.at_level(logging.INFO, logger="envs.mujoco"):
-        brax_env.__wrapped__("halfcheetah")  # Brax's model sets the deprecated settotalmass
-    assert any("settotalmass" in r.getMessage() for r in caplog.records)
+def test_loading_a_task_leaves_the_output_and_working_directory_clean(tmp_path):
+    # a fresh process: mujoco.mjx prints its warp notice only on first import; Brax's halfcheetah model
+    # sets the deprecated settotalmass, which MuJoCo would write to MUJOCO_LOG.TXT here
+    code = ("import logging, mujoco; logging.basicConfig(level=logging.INFO, format='LOG %(message)s');"
+            "from envs.mujoco import brax_env; brax_env('halfcheetah');"
+            "assert mujoco.get_mju_user_warning() is None")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
+    done = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout == ""
+    logged = [line for line in done.stderr.splitlines() if line.startswith("LOG ")]
+    assert any("settotalmass" in line for line in logged), done.stderr
+    assert "not actively being maintained" not in done.stderr
     assert list(tmp_path.iterdir()) == []
-    assert mujoco.get_mju_user_warning() is None  # MuJoCo's own handler is back
 
 
 def test_per_client_physics_changes_dynamics_without_a_retrace():
