@@ -60,6 +60,7 @@ def _distributed(coordinator: str | None, num_processes: int | None, process_id:
 
 def _parser() -> OneLineParser:
     parser = OneLineParser(prog="fdrl", description="Federated deep RL with self-regulating training.")
+    parser.add_argument("--version", action="version", version=_version())
     sub = parser.add_subparsers(dest="command", parser_class=OneLineParser,
                                 metavar="{run,table,grid,report,bench,bench-envs}")
     run = sub.add_parser(
@@ -130,6 +131,22 @@ def _parser() -> OneLineParser:
                        help="MJX solver settings (envs/mujoco.py: SOLVERS; default: brax)")
     bench.add_argument("--out", type=_json_file, default=None, help="JSON file for the rows")
     return parser
+
+
+def _version() -> str:
+    """fdrl_jax's version and those of the packages its numbers depend on (read from the installed
+    metadata: nothing is imported)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    from fdrl_jax import __version__
+
+    def installed(name: str) -> str:
+        try:
+            return f"{name} {version(name)}"
+        except PackageNotFoundError:
+            return f"{name} not installed"
+
+    return f"fdrl_jax {__version__} ({', '.join(map(installed, ('jax', 'flax', 'optax', 'brax', 'mujoco-mjx')))})"
 
 
 def _names(text: str) -> list[str]:

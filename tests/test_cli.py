@@ -69,6 +69,17 @@ def test_out_that_is_a_file_exits_2_and_leaves_it_alone(tmp_path, capsys):
     assert taken.read_text() == "kept" and [p.name for p in tmp_path.iterdir()] == ["results.txt"]
 
 
+def test_version_names_the_library_and_jax(capsys):
+    import jax
+
+    import fdrl_jax
+
+    with pytest.raises(SystemExit) as exc:
+        main(["--version"])
+    assert exc.value.code == 0
+    assert capsys.readouterr().out.startswith(f"fdrl_jax {fdrl_jax.__version__} (jax {jax.__version__}, flax ")
+
+
 def test_paper_labels_parse():
     assert parse_method("Ours+QAvg") == ("qavg", True, True)
     assert parse_method("ST+FedAvg") == ("qavg", True, False)
