@@ -1,6 +1,8 @@
 import json
 import subprocess
 import sys
+import tomllib
+from pathlib import Path
 
 import pytest
 
@@ -78,6 +80,8 @@ def test_version_names_the_library_and_jax(capsys):
         main(["--version"])
     assert exc.value.code == 0
     assert capsys.readouterr().out.startswith(f"fdrl_jax {fdrl_jax.__version__} (jax {jax.__version__}, flax ")
+    with open(Path(__file__).resolve().parent.parent / "pyproject.toml", "rb") as f:
+        assert tomllib.load(f)["project"]["version"] == fdrl_jax.__version__  # one version, two places
 
 
 def test_paper_labels_parse():
