@@ -27,14 +27,19 @@ def load_runs(folder: Path) -> tuple[list[dict], list[str]]:
     runs, unfinished = [], []
     for path in sorted(p for p in folder.iterdir() if (p / "config.json").exists()):
         f = RunFolder(path)
-        meta = json.loads((path / "config.json").read_text())
-        if not f.summary_path.exists():
-            unfinished.append(path.name)
-            continue
-        cell = meta.get("cell") or {"table": None, "row": meta["label"], "column": meta["config"]["task"],
-                                    "setting": "", "paper": None}
-        runs.append({"name": path.name, "cell": cell, "summary": f.summary(), "folder": f,
-                     "seeds": meta["config"]["seeds"]})
+        try:
+            meta = json.loads((path / "config.json").read_text())
+            if not f.summary_path.exists():
+                unfinished.append(path.name)
+                continue
+            cell = meta.get("cell") or {"table": None, "row": meta["label"], "column": meta["config"]["task"],
+                                        "setting": "", "paper": None}
+            runs.append({"name": path.name, "cell": cell, "summary": f.summary(), "folder": f,
+                         "seeds": meta["config"]["seeds"]})
+        except (json.JSONDecodeError, KeyError, TypeError) as err:
+            what = f"{type(err).__name__}: {err}" if not isinstance(err, KeyError) else f"no field {err}"
+            raise ReportError(f"folder: {path} is not a run folder written by fdrl ({what}); move it out of "
+                              f"{folder} or delete it") from None
     runs.sort(key=lambda r: (r["cell"]["table"] or 0, r["cell"].get("index", 0), r["name"]))
     return runs, unfinished
 

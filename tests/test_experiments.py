@@ -154,6 +154,12 @@ def test_grid_batches_noise_levels_skips_finished_cells_and_reports(tmp_path, ca
     assert capsys.readouterr().out.count("skip ") == 4
     assert (out / cells[0].name / "summary.json").read_text() == before
     assert main(["report", str(tmp_path / "nothing")]) == 2
+    (out / cells[2].name / "summary.json").write_text("{trunc")  # a damaged run folder: one line, nothing lost
+    capsys.readouterr()
+    assert main(["report", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert f"{out / cells[2].name} is not a run folder written by fdrl (JSONDecodeError" in err and err.count("\n") == 1
+    assert (out / "report.md").read_text() == report
 
 
 def test_bench_counts_updates_and_bytes_per_client(capsys):
