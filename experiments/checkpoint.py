@@ -55,6 +55,8 @@ class Checkpoints:
         self.manager = ocp.CheckpointManager(self.folder, options=options)
 
     def save(self, next_round: int, state: Any) -> None:
+        if next_round in self.manager.all_steps():  # resumed from an older one (the newer was unreadable)
+            self.manager.delete(next_round)
         self.manager.save(next_round, args=ocp.args.StandardSave(to_saveable(state)), force=True)
         self.manager.wait_until_finished()
 

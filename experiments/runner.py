@@ -15,6 +15,7 @@ import dataclasses
 import json
 import os
 import platform
+import shutil
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
@@ -23,6 +24,7 @@ from typing import Any, Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.experimental import multihost_utils
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
@@ -324,6 +326,23 @@ def timed_compile(lowered) -> tuple[Any, float]:
     return lowered.compile(), time.perf_counter() - t0
 
 
+def _restore_newest_readable(plan: Plan, checkpoints: list[Checkpoints], seeds: list[int], steps: list[int],
+                             names: str, console: Console) -> tuple[int, Any]:
+    """(round, state) from the newest of `steps` whose checkpoints all read back. A damaged newest one (a
+    disk fault, a copy cut short) falls back to the one kept before it, said in a line; none readable is
+    an error that deletes nothing."""
+    for step in steps:
+        try:
+            return step, restore_runs(plan, checkpoints, seeds, step)
+        except Exception as err:  # orbax and tensorstore raise many types for a damaged folder
+            why = str(err).split(" [tensorstore_spec")[0].split("\n")[0]
+            why = why if len(why) <= 300 else why[:300] + " ..."
+            console.print(f"[yellow]--resume: the checkpoint of {names} at round {step} cannot be read: "
+                          f"{type(err).__name__}: {why}[/]", soft_wrap=True)
+    raise RunError(f"--resume: no checkpoint of {names} can be read (rounds {', '.join(map(str, steps))}; "
+                   "why is said above); --force starts over, deleting them")
+
+
 def restore_runs(plan: Plan, checkpoints: list[Checkpoints], seeds: list[int], step: int) -> Any:
     """The group's round state from its cells' checkpoints at `step`, each restored straight into its
     place (shapes and shardings from `plan.abstract`, no initial state built first) and joined leaf by
@@ -386,14 +405,20 @@ def run_group(group: list[Cell], out_root: str | Path, *, force: bool = False, r
     check_fits(plan, compiled)  # before any state is made or folder written to
 
     start, state = 0, None
+    if force and not resume:  # started over: a later --resume must not find the old run's checkpoints
+        if jax.process_index() == 0:
+            for _, f in todo:
+                shutil.rmtree(f.checkpoint_path, ignore_errors=True)
+        if jax.process_count() > 1:
+            multihost_utils.sync_global_devices("fdrl: old checkpoints removed")
     checkpoints = [Checkpoints(f.checkpoint_path) for _, f in todo] if (checkpoint_every or resume) else []
     if resume and all(ck.latest() is not None for ck in checkpoints):
         steps = [set(ck.manager.all_steps()) for ck in checkpoints]
         common = set.intersection(*steps)
         if not common:
             raise RunError(f"--resume: the checkpoints of {', '.join(c.name for c, _ in todo)} share no round")
-        start = max(common)
-        state = restore_runs(plan, checkpoints, seeds, start)
+        start, state = _restore_newest_readable(plan, checkpoints, seeds, sorted(common, reverse=True), names,
+                                                 console)
         console.print(f"resuming {', '.join(c.name for c, _ in todo)} at round {start + 1}")
     elif resume and any(f.started() for _, f in todo):
         console.print("[yellow]--resume: no checkpoint found; starting over[/]")

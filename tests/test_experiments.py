@@ -101,6 +101,41 @@ def test_resumed_run_equals_the_uninterrupted_one_exactly(tmp_path, monkeypatch,
         assert full[0]["final_return_seeds"] != full[1]["final_return_seeds"]  # the cells' states were not mixed
 
 
+def test_damaged_checkpoint_falls_back_to_the_one_before_and_force_removes_old_ones(tmp_path, capsys):
+    config = small_config(**TINY)
+    full = run_group([Cell("r", config)], tmp_path / "full", progress=False)[0]
+
+    def interrupt(done):
+        if done == 3:
+            raise KeyboardInterrupt
+
+    with pytest.raises(Interrupted):
+        run_group([Cell("r", config)], tmp_path, progress=False, checkpoint_every=1, on_chunk=interrupt)
+    kept = tmp_path / "r" / "checkpoint"
+    assert sorted(p.name for p in kept.iterdir() if p.name.isdigit()) == ["2", "3"]
+    for blob in (kept / "3").rglob("*"):
+        if blob.is_file() and blob.parent.name == "d":  # the arrays' data: a disk fault, a copy cut short
+            blob.write_bytes(b"\0" * 8)
+    capsys.readouterr()
+    resumed = run_group([Cell("r", config)], tmp_path, progress=False, resume=True)[0]
+    assert "the checkpoint of r at round 3 cannot be read" in capsys.readouterr().out
+    assert resumed["resumed_at_round"] == 2
+    assert _rows(tmp_path / "r") == _rows(tmp_path / "full" / "r") and resumed["final_return_seeds"] == full["final_return_seeds"]
+
+    steps = sorted((p.name for p in kept.iterdir() if p.name.isdigit()), reverse=True)
+    for blob in kept.rglob("*"):  # now none is readable: an error, and nothing is deleted
+        if blob.is_file() and blob.parent.name == "d":
+            blob.write_bytes(b"\0" * 8)
+    (tmp_path / "r" / "summary.json").unlink()
+    before = _tree_bytes(tmp_path / "r")
+    with pytest.raises(RunError, match=rf"--resume: no checkpoint of r can be read \(rounds {', '.join(steps)}; why"):
+        run_group([Cell("r", config)], tmp_path, progress=False, resume=True)
+    assert _tree_bytes(tmp_path / "r") == before
+
+    run_group([Cell("r", config)], tmp_path, progress=False, force=True)  # started over, no checkpoints asked
+    assert not kept.exists()
+
+
 def test_non_finite_loss_stops_its_group_names_it_and_keeps_the_rest(tmp_path):
     good = small_config(**TINY)
     # learning starts in round 3 (warm-up 12 steps at 5 a round); lr 1e38 overflows the first update
