@@ -8,6 +8,7 @@ what is allowed; nothing is written before the whole configuration has been vali
 from __future__ import annotations
 
 import argparse
+import importlib
 import os
 import sys
 from pathlib import Path
@@ -278,6 +279,8 @@ def main(argv: list[str] | None = None) -> int:
             if not cells:
                 raise ConfigError("only", f"no cell of {args['file']} matches {','.join(args['only'])!r}")
             out = out or f"runs/{Path(args['file']).stem}"
+        if control["tensorboard"] and not control["compile_only"] and not _importable("tensorboardX"):
+            raise ConfigError("tensorboard", "needs tensorboardX: pip install 'fdrl_jax[tensorboard]'")
     except ConfigError as err:
         sys.stderr.write(f"{prog}: error: {err}\n")
         return 2
@@ -309,6 +312,14 @@ def main(argv: list[str] | None = None) -> int:
     if args.get("report"):
         _report(out, None, False, True)
     return max((e.code for e in errors), default=0)
+
+
+def _importable(module: str) -> bool:
+    try:
+        importlib.import_module(module)
+    except ImportError:
+        return False
+    return True
 
 
 def _seeds(n: int) -> int:

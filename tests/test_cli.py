@@ -71,6 +71,13 @@ def test_out_that_is_a_file_exits_2_and_leaves_it_alone(tmp_path, capsys):
     assert taken.read_text() == "kept" and [p.name for p in tmp_path.iterdir()] == ["results.txt"]
 
 
+def test_tensorboard_without_tensorboardx_exits_2_before_anything_runs(tmp_path, capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, "tensorboardX", None)  # import fails as when it is not installed
+    assert main(["run", "--out", str(tmp_path), "--tensorboard"]) == 2
+    assert "fdrl run: error: tensorboard: needs tensorboardX: pip install 'fdrl_jax[tensorboard]'" in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())
+
+
 def test_version_names_the_library_and_jax(capsys):
     import jax
 
