@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import envs
 from fdrl_jax import sharding
 from fdrl_jax.communication import tree_bytes
-from fdrl_jax.config import Config, validate
+from fdrl_jax.config import Config, ConfigError, validate
 from fdrl_jax.replay import replay_bytes
 from fdrl_jax.round import flat_local_phase, make_federation
 from fdrl_jax.strategies import make_strategy
@@ -127,6 +127,14 @@ def main_bench(config: Config, clients: list[int], seeds: list[int], steps: int,
     table is printed last."""
     from rich.console import Console
 
+    for d in devices or []:  # before anything is timed: a bad --devices or --pieces fails in a line
+        mesh = sharding.client_mesh(d)
+        for k in clients:
+            sharding.check_clients(k, mesh)
+    missing = [k for k in pieces or [] if k not in clients]
+    if missing:
+        raise ConfigError("pieces", f"got {missing[0]}; each must be one of the client counts timed "
+                          f"({', '.join(map(str, clients))})")
     console = Console(width=160)
     labels = [config] + ([config.replace(st=False, am=False)] if plain else [])
     rows: list[dict] = []

@@ -252,7 +252,7 @@ def main(argv: list[str] | None = None) -> int:
             main_bench(config, args["clients"], args["seeds"], args["steps"], args["repeats"], args["plain"],
                        args["out"], args["peer"], args["peer_steps"], args["devices"],
                        args["pieces"])
-        except (TaskUnavailable, PeerUnavailable, ShardingError) as err:
+        except (TaskUnavailable, PeerUnavailable, ShardingError, ConfigError) as err:
             sys.stderr.write(f"fdrl bench: error: {err}\n")
             return 2
         return 0

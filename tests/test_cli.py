@@ -48,16 +48,20 @@ def test_bad_arguments_exit_2_with_one_line(tmp_path, capsys, argv, needle):
         (["--steps", "0"], "argument --steps: expected an integer >= 1, got '0'"),
         (["--clients", "5,0"], "argument --clients: expected positive integers separated by commas, got '5,0'"),
         (["--out", "."], "argument --out: '.' is a folder; expected a file name such as rows.json"),
+        (["--clients", "5", "--pieces", "7"], "fdrl bench: error: pieces: got 7; each must be one of the client counts "
+         "timed (5)"),
+        (["--clients", "5,6", "--devices", "99"], "fdrl bench: error: devices: got 99; this job sees"),
         (["--out", "missing/rows.json"], "argument --out: 'missing/rows.json': folder missing does not exist"),
     ],
 )
 def test_bench_bad_arguments_exit_2_with_one_line(tmp_path, monkeypatch, capsys, argv, needle):
     monkeypatch.chdir(tmp_path)
     with pytest.raises(SystemExit) as exc:
-        main(["bench", *argv])
+        raise SystemExit(main(["bench", *argv]))  # argparse's errors exit; the rest return 2
     assert exc.value.code == 2
-    err = capsys.readouterr().err
+    out, err = capsys.readouterr()
     assert needle in err and "Traceback" not in err, err
+    assert out == "" and not any(tmp_path.iterdir())  # before anything is timed or written
 
 
 def test_out_that_is_a_file_exits_2_and_leaves_it_alone(tmp_path, capsys):
