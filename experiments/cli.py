@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
+import signal
 import sys
 from pathlib import Path
 
@@ -304,8 +305,8 @@ def main(argv: list[str] | None = None) -> int:
         sys.stderr.write(f"{prog}: error: {err}\n")
         return getattr(err, "code", 2)
     except Interrupted as err:
-        sys.stderr.write(f"{prog}: {err}\n")
-        return 130
+        sys.stderr.write(f"{prog}: {'SIGTERM: ' if err.signum == signal.SIGTERM else ''}{err}\n")
+        return 128 + err.signum  # 130 for Ctrl-C, 143 for SIGTERM, as the shell reports them
     except KeyboardInterrupt:
         sys.stderr.write(f"{prog}: interrupted; the rounds finished so far are in metrics.jsonl\n")
         return 130

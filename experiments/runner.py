@@ -11,11 +11,14 @@ Failure handling: a non-finite loss stops its group with a message naming cell, 
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
 import platform
 import shutil
+import signal
+import threading
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
@@ -70,7 +73,36 @@ class RunError(Exception):
 
 
 class Interrupted(Exception):
-    """Ctrl-C: the rounds so far are written and checkpointed."""
+    """Ctrl-C or SIGTERM: the rounds so far are written and checkpointed. `signum`: which of the two."""
+
+    def __init__(self, message: str, signum: int = signal.SIGINT):
+        super().__init__(message)
+        self.signum = signum
+
+
+@contextlib.contextmanager
+def stop_requests():
+    """While the rounds run, Ctrl-C and SIGTERM (a cluster's scheduler preempting the job, `kill`) are
+    requests, collected in the yielded list: the chunk in flight finishes and is written and saved before
+    the run stops, wherever the signal lands (raising at once, as Python does, could land between writing
+    a chunk and saving it). A second Ctrl-C stops at once. Signals are the main thread's alone; elsewhere
+    nothing changes."""
+    requested: list[int] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield requested
+        return
+
+    def handler(signum, frame):
+        if signum == signal.SIGINT and signal.SIGINT in requested:
+            raise KeyboardInterrupt
+        requested.append(signum)
+
+    old = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield requested
+    finally:
+        for sig, h in old.items():
+            signal.signal(sig, h)
 
 
 def group_key(config: Config) -> Config:
@@ -457,7 +489,8 @@ def run_group(group: list[Cell], out_root: str | Path, *, force: bool = False, r
             ck.save(next_round, cell_slice(state, j))
 
     try:
-        with Progress(*columns, console=console, disable=not progress, transient=True) as bar:
+        with stop_requests() as requested, \
+                Progress(*columns, console=console, disable=not progress, transient=True) as bar:
             task = bar.add_task(config.label, total=config.rounds, completed=start, speed="", ret="")
             for chunk_start in range(start, config.rounds, chunk_rounds):
                 t0, out, interrupted = time.perf_counter(), None, False
@@ -498,6 +531,7 @@ def run_group(group: list[Cell], out_root: str | Path, *, force: bool = False, r
                                    f"{chunk_start + i + 1}, client {client}; run group stopped "
                                    f"({kept('good checkpoint')})", code=3)
                 done = chunk_start + n
+                interrupted = interrupted or bool(requested)
                 if steady_s > 0:
                     speed = f"{steady_rounds * steps_per_round / steady_s:,.0f} env steps/s"
                 else:
@@ -514,7 +548,8 @@ def run_group(group: list[Cell], out_root: str | Path, *, force: bool = False, r
                 if interrupted:
                     raise Interrupted(f"interrupted after round {done}; checkpoint saved, continue with --resume"
                                       if checkpoints else f"interrupted after round {done}; the rounds so far are "
-                                      f"in metrics.jsonl ({config.task} runs on the host: no checkpoint)")
+                                      f"in metrics.jsonl ({config.task} runs on the host: no checkpoint)",
+                                      signal.SIGTERM if signal.SIGTERM in requested else signal.SIGINT)
     finally:
         for log in logs:
             log.close()

@@ -1,4 +1,5 @@
 import json
+import signal
 import subprocess
 import sys
 import tomllib
@@ -149,6 +150,28 @@ def test_small_run_writes_config_metrics_and_summary(tmp_path):
                             "--td3.hidden", "8", "--td3.batch-size", "4", "--td3.warmup-steps", "4", "--no-progress"]) == 0
     assert (tmp_path / "r-1" / "summary.json").exists()
     assert json.loads((run / "summary.json").read_text()) == summary
+
+
+@pytest.mark.parametrize("sig,status", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
+def test_sigterm_and_ctrl_c_finish_the_chunk_checkpoint_and_exit(tmp_path, sig, status):
+    """A scheduler's SIGTERM (preemption) is Ctrl-C: the chunk in flight is written and checkpointed,
+    wherever the signal lands (here mostly between chunks, while rows are written)."""
+    tiny = ["--method", "QAvg", "--clients", "2", "--rounds", "200", "--chunk-rounds", "1", "--local-steps", "5",
+            "--td3.hidden", "8", "--td3.batch-size", "4", "--td3.warmup-steps", "3"]
+    root = Path(__file__).resolve().parent.parent
+    proc = subprocess.Popen([sys.executable, "-m", "experiments.cli", "run", "--out", str(tmp_path), "--name", "t",
+                             "--no-progress", *tiny], cwd=root, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    for line in proc.stdout:
+        if line.startswith("round"):  # the first chunk is done: the rounds run
+            proc.send_signal(sig)
+            break
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == status, err
+    prefix = "SIGTERM: " if sig == signal.SIGTERM else ""
+    assert f"fdrl run: {prefix}interrupted after round " in err and "checkpoint saved, continue with --resume" in err
+    stopped = int(err.split("interrupted after round ")[1].split(";")[0])
+    assert 1 <= stopped < 200 and (tmp_path / "t" / "checkpoint" / str(stopped)).is_dir()
+    assert len((tmp_path / "t" / "metrics.jsonl").read_text().splitlines()) == stopped
 
 
 def test_console_script_entry_point_help():
