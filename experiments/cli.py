@@ -96,11 +96,11 @@ def _parser() -> OneLineParser:
     learner = sub.add_parser("bench", help="client-updates/s, compile time and memory of the learner",
                              description="Times the clients' local phase (env step + full update, incl. AM and "
                              "masks) for each client count and number of batched seeds; see experiments/bench.py.")
-    learner.add_argument("--task", default="pendulum")
-    learner.add_argument("--method", default="Ours+QAvg")
+    learner.add_argument("--task", default="pendulum", help="any task of fdrl run (default: pendulum)")
+    learner.add_argument("--method", default="Ours+QAvg", help="a label of fdrl run (default: Ours+QAvg)")
     learner.add_argument("--clients", type=_positive_ints, default="5,50,500", help="comma list (default: 5,50,500)")
     learner.add_argument("--seeds", type=_positive_ints, default="1", help="comma list of batched seeds (default: 1)")
-    learner.add_argument("--steps", type=_positive_int, default=100, help="local steps per timed call")
+    learner.add_argument("--steps", type=_positive_int, default=100, help="local steps per timed call (default: 100)")
     learner.add_argument("--repeats", type=_positive_int, default=5, help="timed calls (default: 5)")
     learner.add_argument("--hidden", type=_positive_int, default=256, help="network width (default: 256)")
     learner.add_argument("--batch-size", type=_positive_int, default=256, help="minibatch (default: 256)")
@@ -109,7 +109,8 @@ def _parser() -> OneLineParser:
                          help="MJX solver settings of the MuJoCo tasks (envs/mujoco.py: SOLVERS; default: brax)")
     learner.add_argument("--peer", type=_non_negative_int, default=0, metavar="N",
                          help="also time stable-baselines3's TD3, N agents one after another (the bench extra)")
-    learner.add_argument("--peer-steps", type=_positive_int, default=1000, help="timed steps per SB3 agent")
+    learner.add_argument("--peer-steps", type=_positive_int, default=1000,
+                         help="timed steps per SB3 agent (default: 1000)")
     learner.add_argument("--devices", type=_positive_ints, default=None,
                          help="comma list: also time the sharded code path over that many devices")
     learner.add_argument("--pieces", type=_positive_ints, default=None, metavar="K",

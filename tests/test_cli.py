@@ -79,7 +79,8 @@ def test_out_that_is_a_file_exits_2_and_leaves_it_alone(tmp_path, capsys):
 def test_tensorboard_without_tensorboardx_exits_2_before_anything_runs(tmp_path, capsys, monkeypatch):
     monkeypatch.setitem(sys.modules, "tensorboardX", None)  # import fails as when it is not installed
     assert main(["run", "--out", str(tmp_path), "--tensorboard"]) == 2
-    assert "fdrl run: error: tensorboard: needs tensorboardX: pip install 'fdrl_jax[tensorboard]'" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "fdrl run: error: tensorboard: needs tensorboardX: pip install 'fdrl_jax[tensorboard]'" in err
     assert not any(tmp_path.iterdir())
 
 
@@ -159,8 +160,8 @@ def test_sigterm_and_ctrl_c_finish_the_chunk_checkpoint_and_exit(tmp_path, sig, 
     tiny = ["--method", "QAvg", "--clients", "2", "--rounds", "200", "--chunk-rounds", "1", "--local-steps", "5",
             "--td3.hidden", "8", "--td3.batch-size", "4", "--td3.warmup-steps", "3"]
     root = Path(__file__).resolve().parent.parent
-    proc = subprocess.Popen([sys.executable, "-m", "experiments.cli", "run", "--out", str(tmp_path), "--name", "t",
-                             "--no-progress", *tiny], cwd=root, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    argv = [sys.executable, "-m", "experiments.cli", "run", "--out", str(tmp_path), "--name", "t", "--no-progress", *tiny]
+    proc = subprocess.Popen(argv, cwd=root, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     for line in proc.stdout:
         if line.startswith("round"):  # the first chunk is done: the rounds run
             proc.send_signal(sig)

@@ -120,7 +120,8 @@ def test_damaged_checkpoint_falls_back_to_the_one_before_and_force_removes_old_o
     resumed = run_group([Cell("r", config)], tmp_path, progress=False, resume=True)[0]
     assert "the checkpoint of r at round 3 cannot be read" in capsys.readouterr().out
     assert resumed["resumed_at_round"] == 2
-    assert _rows(tmp_path / "r") == _rows(tmp_path / "full" / "r") and resumed["final_return_seeds"] == full["final_return_seeds"]
+    assert _rows(tmp_path / "r") == _rows(tmp_path / "full" / "r")
+    assert resumed["final_return_seeds"] == full["final_return_seeds"]
 
     steps = sorted((p.name for p in kept.iterdir() if p.name.isdigit()), reverse=True)
     for blob in kept.rglob("*"):  # now none is readable: an error, and nothing is deleted
