@@ -37,7 +37,7 @@ def load_runs(folder: Path) -> tuple[list[dict], list[str]]:
             runs.append({"name": path.name, "cell": cell, "summary": f.summary(), "folder": f,
                          "seeds": meta["config"]["seeds"]})
         except (json.JSONDecodeError, KeyError, TypeError) as err:
-            what = f"{type(err).__name__}: {err}" if not isinstance(err, KeyError) else f"no field {err}"
+            what = f"no field {err}" if isinstance(err, KeyError) else f"{type(err).__name__}: {err}"
             raise ReportError(f"folder: {path} is not a run folder written by fdrl ({what}); move it out of "
                               f"{folder} or delete it") from None
     runs.sort(key=lambda r: (r["cell"]["table"] or 0, r["cell"].get("index", 0), r["name"]))
