@@ -12,15 +12,16 @@ import importlib
 import os
 import signal
 import sys
+import tempfile
 from pathlib import Path
 
 from fdrl_jax.config import Config, ConfigError, validate
 from experiments.args import OneLineParser, add_dataclass_flags, build_dataclass
 
 
-def _run_control(p: argparse.ArgumentParser, out_default: str | None) -> None:
-    p.add_argument("--out", type=_folder, default=out_default,
-                   help=f"folder of the run folders (default: {out_default})")
+def _run_control(p: argparse.ArgumentParser, out_default: str) -> None:
+    # the default is checked in main, once --compile-only (which writes nothing) is known
+    p.add_argument("--out", type=_folder, default=None, help=f"folder of the run folders (default: {out_default})")
     p.add_argument("--no-progress", action="store_true", help="no live progress bar; one line per chunk")
     p.add_argument("--force", action="store_true", help="rerun finished cells and start unfinished ones over")
     p.add_argument("--resume", action="store_true", help="continue unfinished cells from their last checkpoint")
@@ -82,12 +83,12 @@ def _parser() -> OneLineParser:
                        help="comma list of cell-name patterns (substring or glob), e.g. pendulum,*ours+sccd*")
     table.add_argument("--seeds", type=int, default=5, help="seeds per cell (default: 5)")
     table.add_argument("--report", action="store_true", help="write the report when the table is done")
-    _run_control(table, None)
+    _run_control(table, "runs/tableN")
     grid = sub.add_parser("grid", help="run the cells of a TOML grid file", description="See experiments/grid.py.")
     grid.add_argument("file", help="the grid's TOML file")
     grid.add_argument("--only", type=_patterns, default=None, help="comma list of cell-name patterns")
     grid.add_argument("--report", action="store_true", help="write the report when the grid is done")
-    _run_control(grid, None)
+    _run_control(grid, "runs/<the grid file's name without .toml>")
     report = sub.add_parser("report", help="tables (Markdown, CSV) and learning curves of a folder of runs")
     report.add_argument("folder")
     report.add_argument("--out", type=_folder, default=None, help="where to write (default: the folder itself)")
@@ -173,8 +174,10 @@ def _folder(text: str) -> str:
     existing = next(p for p in (path, *path.parents) if p.exists())
     if not existing.is_dir():
         raise argparse.ArgumentTypeError(f"{text!r}: {existing} is a file, not a folder")
-    if not os.access(existing, os.W_OK | os.X_OK):
-        raise argparse.ArgumentTypeError(f"{text!r}: cannot write in {existing}")
+    try:  # a folder made and removed: os.access says yes to root even on a read-only file system
+        os.rmdir(tempfile.mkdtemp(prefix=".fdrl-", dir=existing))
+    except OSError:
+        raise argparse.ArgumentTypeError(f"{text!r}: cannot write in {existing}") from None
     return text
 
 
@@ -267,7 +270,7 @@ def main(argv: list[str] | None = None) -> int:
         if command == "run":
             name = args.pop("name")
             config = validate(build_dataclass(Config, args))
-            cells, out = None, out
+            cells, out = None, out or "runs"
         elif command == "table":
             from experiments.presets import table_cells
 
@@ -281,8 +284,13 @@ def main(argv: list[str] | None = None) -> int:
             if not cells:
                 raise ConfigError("only", f"no cell of {args['file']} matches {','.join(args['only'])!r}")
             out = out or f"runs/{Path(args['file']).stem}"
-        if control["tensorboard"] and not control["compile_only"] and not _importable("tensorboardX"):
-            raise ConfigError("tensorboard", "needs tensorboardX: pip install 'fdrl_jax[tensorboard]'")
+        if not control["compile_only"]:
+            try:
+                _folder(out)  # the default, when no --out was given (an explicit one was checked by argparse)
+            except argparse.ArgumentTypeError as err:
+                raise ConfigError("out", str(err)) from None
+            if control["tensorboard"] and not _importable("tensorboardX"):
+                raise ConfigError("tensorboard", "needs tensorboardX: pip install 'fdrl_jax[tensorboard]'")
     except ConfigError as err:
         sys.stderr.write(f"{prog}: error: {err}\n")
         return 2
@@ -305,6 +313,10 @@ def main(argv: list[str] | None = None) -> int:
     except (TaskUnavailable, RunError, ConfigError) as err:
         sys.stderr.write(f"{prog}: error: {err}\n")
         return getattr(err, "code", 2)
+    except OSError as err:  # a full disk, a folder made read-only mid-run: what was written before stays
+        where = f"{err.filename}: " if err.filename else ""
+        sys.stderr.write(f"{prog}: error: {where}{err.strerror or err}\n")
+        return 2
     except Interrupted as err:
         sys.stderr.write(f"{prog}: {'SIGTERM: ' if err.signum == signal.SIGTERM else ''}{err}\n")
         return 128 + err.signum  # 130 for Ctrl-C, 143 for SIGTERM, as the shell reports them

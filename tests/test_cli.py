@@ -76,6 +76,39 @@ def test_out_that_is_a_file_exits_2_and_leaves_it_alone(tmp_path, capsys):
     assert taken.read_text() == "kept" and [p.name for p in tmp_path.iterdir()] == ["results.txt"]
 
 
+def test_default_out_is_checked_before_anything_runs(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "runs").write_text("kept")
+    for argv, shown in ((["run"], "runs"), (["table", "2"], "runs/table2")):
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert err == f"fdrl {argv[0]}: error: out: {shown!r}: runs is a file, not a folder\n", err
+    assert (tmp_path / "runs").read_text() == "kept"
+
+
+@pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="needs Linux's /proc")
+def test_out_on_a_file_system_that_refuses_folders_exits_2(capsys):
+    # os.access says /proc is writable to root; only making a folder there tells
+    with pytest.raises(SystemExit) as exc:
+        main(["run", "--out", "/proc/fdrl-runs"])
+    assert exc.value.code == 2
+    assert "argument --out: '/proc/fdrl-runs': cannot write in /proc" in capsys.readouterr().err
+
+
+def test_a_write_that_fails_mid_run_ends_in_one_line(tmp_path, monkeypatch, capsys):
+    from experiments import store
+
+    def full(self, name, data):
+        raise OSError(28, "No space left on device", str(self.path / name))
+
+    monkeypatch.setattr(store.RunFolder, "write_json", full)
+    argv = ["run", "--out", str(tmp_path), "--name", "r", "--rounds", "1", "--local-steps", "4", "--clients", "2",
+            "--td3.hidden", "8", "--td3.batch-size", "4", "--td3.warmup-steps", "2", "--no-progress"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err == f"fdrl run: error: {tmp_path / 'r' / 'config.json'}: No space left on device\n", err
+
+
 def test_tensorboard_without_tensorboardx_exits_2_before_anything_runs(tmp_path, capsys, monkeypatch):
     monkeypatch.setitem(sys.modules, "tensorboardX", None)  # import fails as when it is not installed
     assert main(["run", "--out", str(tmp_path), "--tensorboard"]) == 2

@@ -309,7 +309,7 @@ def test_bench_peer_missing_is_a_clear_error(capsys, monkeypatch):
     assert "fdrl bench: error:" in err and "bench extra" in err and "Traceback" not in err
 
 
-def test_compile_only_compiles_each_group_once_and_writes_nothing(tmp_path, capsys):
+def test_compile_only_compiles_each_group_once_and_writes_nothing(tmp_path, monkeypatch, capsys):
     from experiments.runner import compile_groups
 
     td3 = TD3Config(hidden=8, batch_size=4, warmup_steps=3)
@@ -320,9 +320,11 @@ def test_compile_only_compiles_each_group_once_and_writes_nothing(tmp_path, caps
     assert [r["cells"] for r in rows] == [["a", "b"], ["c"]]  # seeds share a program; plain TD3 is another
     assert [r["runs"] for r in rows] == [2 * base.seeds, base.seeds]
     assert all(r["compile_s"] > 0 and r["device_bytes"] > 0 for r in rows)
-    out = tmp_path / "never"
-    assert main(["run", "--compile-only", "--rounds", "2", "--clients", "2", "--out", str(out)]) == 0
-    assert "compile" in capsys.readouterr().out and not out.exists()
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "runs").write_text("not a folder")  # the default --out: no matter, as nothing is written
+    assert main(["run", "--compile-only", "--rounds", "2", "--clients", "2"]) == 0
+    assert "compile" in capsys.readouterr().out
+    assert [p.name for p in tmp_path.iterdir()] == ["runs"] and (tmp_path / "runs").read_text() == "not a folder"
 
 
 def test_a_group_too_large_for_the_device_runs_as_programs_that_fit(tmp_path, monkeypatch, capsys):
