@@ -7,6 +7,8 @@ and only the newest `keep` checkpoints are kept, so an interrupted save never re
 """
 from __future__ import annotations
 
+import sys
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -46,6 +48,25 @@ def saveable_shapes(like: Any) -> Any:
                         shapes, like)
 
 
+def _drop_stray_callbacks() -> None:
+    """When one array of a checkpoint cannot be read, the restore raises at once, and the reads still in
+    flight finish in tensorstore's threads and call back into the asyncio loop that orbax has already
+    closed: hundreds of "Event loop is closed" tracebacks on stderr, after the one error that matters.
+    Those, and only those, are dropped (the hook is installed once and chains to the one it replaced)."""
+    previous = sys.unraisablehook
+    if getattr(previous, "drops_stray_callbacks", False):
+        return
+
+    def hook(unraisable):
+        exc = unraisable.exc_value
+        stray = isinstance(exc, RuntimeError) and str(exc) == "Event loop is closed"
+        if not (stray and threading.current_thread() is not threading.main_thread()):
+            previous(unraisable)
+
+    hook.drops_stray_callbacks = True
+    sys.unraisablehook = hook
+
+
 class Checkpoints:
     """`save(next_round, state)`, `latest()` and `restore(like)` over one folder."""
 
@@ -68,6 +89,7 @@ class Checkpoints:
         """(next round, state) of checkpoint `step` (default: the newest), shaped and placed like `like`
         (arrays, or `jax.ShapeDtypeStruct`s with shardings: no state need exist before the restore)."""
         step = self.latest() if step is None else step
+        _drop_stray_callbacks()  # before the read: the callbacks come as soon as it fails
         raw = self.manager.restore(step, args=ocp.args.StandardRestore(saveable_shapes(like)))
         return step, from_saveable(raw, like)
 

@@ -447,10 +447,15 @@ def run_group(group: list[Cell], out_root: str | Path, *, force: bool = False, r
     if resume and all(ck.latest() is not None for ck in checkpoints):
         steps = [set(ck.manager.all_steps()) for ck in checkpoints]
         common = set.intersection(*steps)
-        if not common:
-            raise RunError(f"--resume: the checkpoints of {', '.join(c.name for c, _ in todo)} share no round")
-        start, state = _restore_newest_readable(plan, checkpoints, seeds, sorted(common, reverse=True), names,
-                                                 console)
+        try:
+            if not common:
+                raise RunError(f"--resume: the checkpoints of {', '.join(c.name for c, _ in todo)} share no round")
+            start, state = _restore_newest_readable(plan, checkpoints, seeds, sorted(common, reverse=True), names,
+                                                     console)
+        except BaseException:  # closed here, as the loop's `finally` that closes them is not reached
+            for ck in checkpoints:
+                ck.close()
+            raise
         console.print(f"resuming {', '.join(c.name for c, _ in todo)} at round {start + 1}")
     elif resume and any(f.started() for _, f in todo):
         console.print("[yellow]--resume: no checkpoint found; starting over[/]")

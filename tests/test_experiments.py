@@ -101,6 +101,7 @@ def test_resumed_run_equals_the_uninterrupted_one_exactly(tmp_path, monkeypatch,
         assert full[0]["final_return_seeds"] != full[1]["final_return_seeds"]  # the cells' states were not mixed
 
 
+@pytest.mark.filterwarnings("error::pytest.PytestUnraisableExceptionWarning")  # orbax's stray callbacks: none
 def test_damaged_checkpoint_falls_back_to_the_one_before_and_force_removes_old_ones(tmp_path, capsys):
     config = small_config(**TINY)
     full = run_group([Cell("r", config)], tmp_path / "full", progress=False)[0]
