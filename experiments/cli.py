@@ -189,8 +189,15 @@ def _json_file(text: str) -> str:
     parent = path.parent
     if not parent.is_dir():
         raise argparse.ArgumentTypeError(f"{text!r}: folder {parent} does not exist")
-    if not os.access(parent, os.W_OK | os.X_OK) or (path.exists() and not os.access(path, os.W_OK)):
-        raise argparse.ArgumentTypeError(f"{text!r}: cannot write it")
+    try:  # tried, not asked of os.access (see _folder); opening in append mode changes nothing there
+        if path.exists():
+            path.open("a").close()
+        else:
+            fd, probe = tempfile.mkstemp(prefix=".fdrl-", dir=parent)
+            os.close(fd)
+            os.unlink(probe)
+    except OSError:
+        raise argparse.ArgumentTypeError(f"{text!r}: cannot write it") from None
     return text
 
 

@@ -87,12 +87,14 @@ def test_default_out_is_checked_before_anything_runs(tmp_path, monkeypatch, caps
 
 
 @pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="needs Linux's /proc")
-def test_out_on_a_file_system_that_refuses_folders_exits_2(capsys):
-    # os.access says /proc is writable to root; only making a folder there tells
-    with pytest.raises(SystemExit) as exc:
-        main(["run", "--out", "/proc/fdrl-runs"])
-    assert exc.value.code == 2
-    assert "argument --out: '/proc/fdrl-runs': cannot write in /proc" in capsys.readouterr().err
+def test_out_on_a_file_system_that_refuses_writes_exits_2(capsys):
+    # os.access says /proc is writable to root; only making something there tells
+    for argv, needle in ((["run", "--out", "/proc/fdrl-runs"], "'/proc/fdrl-runs': cannot write in /proc"),
+                         (["bench", "--out", "/proc/rows.json"], "'/proc/rows.json': cannot write it")):
+        with pytest.raises(SystemExit) as exc:
+            main(argv)
+        assert exc.value.code == 2
+        assert f"fdrl {argv[0]}: error: argument --out: {needle}" in capsys.readouterr().err
 
 
 def test_a_write_that_fails_mid_run_ends_in_one_line(tmp_path, monkeypatch, capsys):
