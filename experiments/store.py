@@ -21,7 +21,10 @@ FINAL_WINDOW = 10  # the paper's final return: mean over the last 10 rounds
 
 
 def safe_name(name: str) -> str:
-    return re.sub(r"[^A-Za-z0-9._+-]", "_", name)
+    """A run's folder name: one path component, not hidden. Leading dots become underscores too, so that
+    `--name ..` cannot write into the folder above the runs."""
+    name = re.sub(r"[^A-Za-z0-9._+-]", "_", name)
+    return "_" * (len(name) - len(name.lstrip("."))) + name.lstrip(".")
 
 
 def final_return(per_round: np.ndarray) -> np.ndarray:

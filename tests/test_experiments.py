@@ -101,6 +101,14 @@ def test_resumed_run_equals_the_uninterrupted_one_exactly(tmp_path, monkeypatch,
         assert full[0]["final_return_seeds"] != full[1]["final_return_seeds"]  # the cells' states were not mixed
 
 
+@pytest.mark.parametrize("name,folder", [("ours/pendulum", "ours_pendulum"), ("..", "__"), (".", "_"),
+                                         ("../x", "___x"), (".hidden", "_hidden"), ("a..b", "a..b")])
+def test_a_run_name_is_one_visible_folder_under_out(name, folder):
+    from experiments.store import safe_name
+
+    assert safe_name(name) == folder
+
+
 @pytest.mark.filterwarnings("error::pytest.PytestUnraisableExceptionWarning")  # orbax's stray callbacks: none
 def test_damaged_checkpoint_falls_back_to_the_one_before_and_force_removes_old_ones(tmp_path, capsys):
     config = small_config(**TINY)
