@@ -13,9 +13,7 @@ from the state pytree; peak device memory where the backend reports it (GPUs).
 """
 from __future__ import annotations
 
-import json
 import time
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -29,6 +27,7 @@ from fdrl_jax.round import flat_local_phase, make_federation
 from fdrl_jax.strategies import make_strategy
 from experiments.memory import on_out_of_memory, over_device_limit
 from experiments.roofline import roofline, update_cost
+from experiments.store import write_json
 from experiments.timing import median_spread, timed_calls
 
 
@@ -172,7 +171,7 @@ def main_bench(config: Config, clients: list[int], seeds: list[int], steps: int,
                               f"compile {row['compile_s']:.1f} s  per client: buffer {mem['buffer'] / 1e6:.1f} MB, "
                               f"params {mem['params'] / 1e6:.2f} MB, optimizer {mem['optimizer'] / 1e6:.2f} MB")
                 if out:  # the rate is kept before the cost model compiles (tens of seconds on a GPU)
-                    Path(out).write_text(json.dumps(rows, indent=2))
+                    write_json(out, rows)
                 for d in devices or []:  # the sharded code path beside the unsharded one
                     shard_row = bench_updates(c, k, s, steps, repeats, devices=d)
                     shard_row["x_unsharded_time"] = row["client_updates_per_s"] / shard_row["client_updates_per_s"]
@@ -189,7 +188,7 @@ def main_bench(config: Config, clients: list[int], seeds: list[int], steps: int,
                     row["profile"] = profile_pieces(c, envs.make_env(c.task, c.env), k, cost=costs[c.label])
                     console.print(profile_table(row["profile"], row["median_s"] / steps))
                 if out:
-                    Path(out).write_text(json.dumps(rows, indent=2))
+                    write_json(out, rows)
             pair = [r for r in rows if r.get("clients") == k and r.get("seeds") == s and "devices" in r
                     and r["devices"] is None]
             if plain and len(pair) == 2:
@@ -197,7 +196,7 @@ def main_bench(config: Config, clients: list[int], seeds: list[int], steps: int,
                 full["x_plain_time"] = base["client_updates_per_s"] / full["client_updates_per_s"]
                 console.print(f"   ST + AM cost: {full['x_plain_time']:.2f}x plain TD3's time per update")
     if out:
-        Path(out).write_text(json.dumps(rows, indent=2))
+        write_json(out, rows)
     console.print(summary_table(rows))
     return rows
 

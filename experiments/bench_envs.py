@@ -11,9 +11,7 @@ from __future__ import annotations
 
 import functools
 import itertools
-import json
 import time
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -21,6 +19,7 @@ import jax.numpy as jnp
 import envs
 from fdrl_jax.config import EnvConfig
 from fdrl_jax.round import CLIENTS_AXIS
+from experiments.store import write_json
 from experiments.timing import median_spread, timed_calls
 
 
@@ -85,7 +84,7 @@ def main_bench(tasks: list[str], batches: list[int], steps: int, repeats: int, o
             console.print(f"{task:>22} batch {batch:5d}: {row['env_steps_per_s']:12.0f} steps/s  "
                           f"({row['step_ms']:.3f} ms/step, spread {row['spread']:.1%})  compile {row['compile_s']:.1f} s")
             if out:
-                Path(out).write_text(json.dumps(rows, indent=2))
+                write_json(out, rows)
     table = Table(title=f"env steps per second on {jax.devices()[0].device_kind} (jax {jax.__version__})")
     for col in ("task", "batch", "steps/s", "ms/step", "compile s"):
         table.add_column(col, justify="right")

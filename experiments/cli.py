@@ -245,6 +245,8 @@ def main(argv: list[str] | None = None) -> int:
         except TaskUnavailable as err:
             sys.stderr.write(f"fdrl bench-envs: error: {err}\n")
             return 2
+        except (KeyboardInterrupt, OSError) as err:
+            return _bench_stopped("fdrl bench-envs", err, args["out"])
         return 0
     if command == "bench":
         from fdrl_jax.config import EnvConfig, TD3Config
@@ -267,6 +269,8 @@ def main(argv: list[str] | None = None) -> int:
         except (TaskUnavailable, PeerUnavailable, ShardingError, ConfigError) as err:
             sys.stderr.write(f"fdrl bench: error: {err}\n")
             return 2
+        except (KeyboardInterrupt, OSError) as err:
+            return _bench_stopped("fdrl bench", err, args["out"])
         return 0
     if command == "report":
         return _report(args["folder"], args["out"], args["iqm"], not args["no_plots"])
@@ -321,8 +325,7 @@ def main(argv: list[str] | None = None) -> int:
         sys.stderr.write(f"{prog}: error: {err}\n")
         return getattr(err, "code", 2)
     except OSError as err:  # a full disk, a folder made read-only mid-run: what was written before stays
-        where = f"{err.filename}: " if err.filename else ""
-        sys.stderr.write(f"{prog}: error: {where}{err.strerror or err}\n")
+        sys.stderr.write(f"{prog}: error: {_os_error(err)}\n")
         return 2
     except Interrupted as err:
         sys.stderr.write(f"{prog}: {'SIGTERM: ' if err.signum == signal.SIGTERM else ''}{err}\n")
@@ -333,6 +336,21 @@ def main(argv: list[str] | None = None) -> int:
     if args.get("report"):
         _report(out, None, False, True)
     return max((e.code for e in errors), default=0)
+
+
+def _os_error(err: OSError) -> str:
+    return f"{err.filename}: {err.strerror}" if err.filename and err.strerror else str(err)
+
+
+def _bench_stopped(prog: str, err: BaseException, out: str | None) -> int:
+    """Ctrl-C or a failed write in a benchmark: one line; the rows measured before it are in `out`
+    (rewritten whole after each one, by rename)."""
+    kept = f"; the rows measured before it are in {out}" if out and Path(out).exists() else ""
+    if isinstance(err, KeyboardInterrupt):
+        sys.stderr.write(f"{prog}: interrupted{kept}\n")
+        return 130
+    sys.stderr.write(f"{prog}: error: {_os_error(err)}{kept}\n")
+    return 2
 
 
 def _importable(module: str) -> bool:

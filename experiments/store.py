@@ -20,6 +20,14 @@ import numpy as np
 FINAL_WINDOW = 10  # the paper's final return: mean over the last 10 rounds
 
 
+def write_json(path: str | Path, data: Any) -> None:
+    """Written to a temporary file beside it and renamed, so a crash or Ctrl-C never leaves half a file."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(data, indent=2))
+    tmp.replace(path)
+
+
 def safe_name(name: str) -> str:
     """A run's folder name: one path component, not hidden. Leading dots become underscores too, so that
     `--name ..` cannot write into the folder above the runs."""
@@ -64,10 +72,7 @@ class RunFolder:
         return json.loads(self.summary_path.read_text())
 
     def write_json(self, name: str, data: Any) -> None:
-        """Written to a temporary file and renamed, so a crash never leaves half a file."""
-        tmp = self.path / f".{name}.tmp"
-        tmp.write_text(json.dumps(data, indent=2))
-        tmp.replace(self.path / name)
+        write_json(self.path / name, data)
 
     def rows(self, before_round: int | None = None) -> list[dict]:
         if not self.metrics_path.exists():

@@ -246,6 +246,21 @@ def test_bench_reports_a_client_count_too_large_for_the_device_and_skips_larger_
     assert rows[0]["client_updates_per_s"] > 0
 
 
+def test_ctrl_c_in_bench_keeps_the_rows_measured_and_exits_130(tmp_path, capsys, monkeypatch):
+    from experiments import bench
+
+    def ctrl_c(*args, **kwargs):  # after the first row is timed and written, before its cost model
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(bench, "update_cost", ctrl_c)
+    out = tmp_path / "bench.json"
+    assert main(["bench", "--clients", "2,3", "--steps", "2", "--repeats", "1", "--hidden", "8", "--batch-size", "4",
+                 "--out", str(out)]) == 130
+    assert capsys.readouterr().err == f"fdrl bench: interrupted; the rows measured before it are in {out}\n"
+    assert [r["clients"] for r in json.loads(out.read_text())] == [2]
+    assert [p.name for p in tmp_path.iterdir()] == ["bench.json"]  # no temporary file left beside it
+
+
 def test_flop_model_matches_hand_count_and_roofline_bound():
     from experiments.roofline import matmul_flops, roofline, update_cost
 
