@@ -443,57 +443,57 @@ def run_group(group: list[Cell], out_root: str | Path, *, force: bool = False, r
                 shutil.rmtree(f.checkpoint_path, ignore_errors=True)
         if jax.process_count() > 1:
             multihost_utils.sync_global_devices("fdrl: old checkpoints removed")
-    checkpoints = [Checkpoints(f.checkpoint_path) for _, f in todo] if (checkpoint_every or resume) else []
-    if resume and all(ck.latest() is not None for ck in checkpoints):
-        steps = [set(ck.manager.all_steps()) for ck in checkpoints]
-        common = set.intersection(*steps)
-        try:
+    # everything opened from here (checkpoint managers, logs, writers) is closed by the one `finally` below,
+    # whichever step fails: a resume that cannot read, an initial state too large for the device, a full disk
+    checkpoints, logs, writers = [], [], []
+    try:
+        if checkpoint_every or resume:
+            for _, f in todo:  # one by one, so that those made before a failing one are closed too
+                checkpoints.append(Checkpoints(f.checkpoint_path))
+        if resume and all(ck.latest() is not None for ck in checkpoints):
+            steps = [set(ck.manager.all_steps()) for ck in checkpoints]
+            common = set.intersection(*steps)
             if not common:
                 raise RunError(f"--resume: the checkpoints of {', '.join(c.name for c, _ in todo)} share no round")
             start, state = _restore_newest_readable(plan, checkpoints, seeds, sorted(common, reverse=True), names,
                                                      console)
-        except BaseException:  # closed here, as the loop's `finally` that closes them is not reached
-            for ck in checkpoints:
-                ck.close()
-            raise
-        console.print(f"resuming {', '.join(c.name for c, _ in todo)} at round {start + 1}")
-    elif resume and any(f.started() for _, f in todo):
-        console.print("[yellow]--resume: no checkpoint found; starting over[/]")
-    if state is None:
-        state = plan.init(*plan.init_args)
+            console.print(f"resuming {', '.join(c.name for c, _ in todo)} at round {start + 1}")
+        elif resume and any(f.started() for _, f in todo):
+            console.print("[yellow]--resume: no checkpoint found; starting over[/]")
+        if state is None:
+            state = plan.init(*plan.init_args)
 
-    # run 0, client 0: sparsity and buffer size (gathered to every process when the clients are sharded)
-    first = sharding.gather(lambda c: jax.tree.map(lambda x: x[0, 0], c), state.clients, plan.shardings)
-    agent0, buffer0 = first.agent, first.buffer
-    primary = jax.process_index() == 0  # multi-host: every process computes, process 0 alone writes files
-    if not primary:
-        console = Console(quiet=True)
-    per_round, last_row, logs, writers = [], [], [], []
-    for (c, f), s in zip(todo, seeds):
-        if primary:
-            f.path.mkdir(parents=True, exist_ok=True)
-            f.summary_path.unlink(missing_ok=True)  # a forced or resumed cell is unfinished until its new summary
-            f.write_json("config.json", _meta(c, strategy, agent0, buffer0, group))
-        rows = f.truncate_rows(start) if primary else f.rows(start)
-        per_round.append(per_round_returns(rows, s))
-        last_row.append(rows[-1] if rows else None)
-        logs.append(f.metrics_path.open("a") if primary else open(os.devnull, "w"))
-        writers.append(_tensorboard(f.path) if tensorboard and primary else None)
-    steady_s, steady_rounds = 0.0, 0
-    steps_per_round = local_steps(config) * config.clients * sum(seeds)
-    columns = [TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total} rounds"),
-               TextColumn("{task.fields[speed]}"), TextColumn("return {task.fields[ret]}"),
-               TimeElapsedColumn(), TimeRemainingColumn()]
-    last_saved = start
+        # run 0, client 0: sparsity and buffer size (gathered to every process when the clients are sharded)
+        first = sharding.gather(lambda c: jax.tree.map(lambda x: x[0, 0], c), state.clients, plan.shardings)
+        agent0, buffer0 = first.agent, first.buffer
+        primary = jax.process_index() == 0  # multi-host: every process computes, process 0 alone writes files
+        if not primary:
+            console = Console(quiet=True)
+        per_round, last_row = [], []
+        for (c, f), s in zip(todo, seeds):
+            if primary:
+                f.path.mkdir(parents=True, exist_ok=True)
+                f.summary_path.unlink(missing_ok=True)  # a forced or resumed cell is unfinished until its new summary
+                f.write_json("config.json", _meta(c, strategy, agent0, buffer0, group))
+            rows = f.truncate_rows(start) if primary else f.rows(start)
+            per_round.append(per_round_returns(rows, s))
+            last_row.append(rows[-1] if rows else None)
+            logs.append(f.metrics_path.open("a") if primary else open(os.devnull, "w"))
+            writers.append(_tensorboard(f.path) if tensorboard and primary else None)
+        steady_s, steady_rounds = 0.0, 0
+        steps_per_round = local_steps(config) * config.clients * sum(seeds)
+        columns = [TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total} rounds"),
+                   TextColumn("{task.fields[speed]}"), TextColumn("return {task.fields[ret]}"),
+                   TimeElapsedColumn(), TimeRemainingColumn()]
+        last_saved = start
 
-    def kept(what: str) -> str:  # which checkpoint an error leaves behind
-        return f"last {what}: round {last_saved}" if checkpoints and last_saved else "no checkpoint kept"
+        def kept(what: str) -> str:  # which checkpoint an error leaves behind
+            return f"last {what}: round {last_saved}" if checkpoints and last_saved else "no checkpoint kept"
 
-    def save(next_round):
-        for j, ck in enumerate(checkpoints):
-            ck.save(next_round, cell_slice(state, j))
+        def save(next_round):
+            for j, ck in enumerate(checkpoints):
+                ck.save(next_round, cell_slice(state, j))
 
-    try:
         with stop_requests() as requested, \
                 Progress(*columns, console=console, disable=not progress, transient=True) as bar:
             task = bar.add_task(config.label, total=config.rounds, completed=start, speed="", ret="")

@@ -146,6 +146,45 @@ def test_damaged_checkpoint_falls_back_to_the_one_before_and_force_removes_old_o
     assert not kept.exists()
 
 
+@pytest.mark.parametrize("fails", ["init", "resume"])
+def test_checkpoint_managers_are_closed_when_the_run_fails_before_its_first_round(tmp_path, monkeypatch, fails):
+    from experiments import checkpoint
+
+    made = []
+
+    class Counted(checkpoint.Checkpoints):
+        def __init__(self, *a, **kw):
+            super().__init__(*a, **kw)
+            self.closed = False
+            made.append(self)
+
+        def close(self):
+            self.closed = True
+            super().close()
+
+    config = small_config(**TINY)
+    group = [Cell("a", config), Cell("b", config.replace(seed=1))]
+    if fails == "resume":  # checkpoints of different rounds: "share no round"
+        for cell, stop in zip(group, (1, 2)):
+            with pytest.raises(Interrupted):
+                run_group([cell], tmp_path, progress=False, on_chunk=lambda done, s=stop: _stop_at(done, s))
+    else:  # the initial state does not fit on the device
+        def no_memory(*args):
+            raise RunError("out of memory")
+
+        planned = runner.plan_group
+        monkeypatch.setattr(runner, "plan_group", lambda *a, **kw: planned(*a, **kw)._replace(init=no_memory))
+    monkeypatch.setattr(runner, "Checkpoints", Counted)
+    with pytest.raises(RunError, match="share no round" if fails == "resume" else "out of memory"):
+        run_group(group, tmp_path, progress=False, resume=fails == "resume", checkpoint_every=1)
+    assert len(made) == 2 and all(ck.closed for ck in made)
+
+
+def _stop_at(done, stop):
+    if done == stop:
+        raise KeyboardInterrupt
+
+
 def test_non_finite_loss_stops_its_group_names_it_and_keeps_the_rest(tmp_path):
     good = small_config(**TINY)
     # learning starts in round 3 (warm-up 12 steps at 5 a round); lr 1e38 overflows the first update
