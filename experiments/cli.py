@@ -174,10 +174,8 @@ def _folder(text: str) -> str:
     existing = next(p for p in (path, *path.parents) if p.exists())
     if not existing.is_dir():
         raise argparse.ArgumentTypeError(f"{text!r}: {existing} is a file, not a folder")
-    try:  # a folder made and removed: os.access says yes to root even on a read-only file system
-        os.rmdir(tempfile.mkdtemp(prefix=".fdrl-", dir=existing))
-    except OSError:
-        raise argparse.ArgumentTypeError(f"{text!r}: cannot write in {existing}") from None
+    if not _writable(existing):
+        raise argparse.ArgumentTypeError(f"{text!r}: cannot write in {existing}")
     return text
 
 
@@ -189,16 +187,21 @@ def _json_file(text: str) -> str:
     parent = path.parent
     if not parent.is_dir():
         raise argparse.ArgumentTypeError(f"{text!r}: folder {parent} does not exist")
-    try:  # tried, not asked of os.access (see _folder); opening in append mode changes nothing there
-        if path.exists():
-            path.open("a").close()
-        else:
-            fd, probe = tempfile.mkstemp(prefix=".fdrl-", dir=parent)
-            os.close(fd)
-            os.unlink(probe)
-    except OSError:
-        raise argparse.ArgumentTypeError(f"{text!r}: cannot write it") from None
+    if not _writable(parent):  # the rows go to a temporary file there, renamed over the file (store.write_json)
+        raise argparse.ArgumentTypeError(f"{text!r}: cannot write in {parent}")
     return text
+
+
+def _writable(folder: Path) -> bool:
+    """Whether a file can be made in `folder`: tried, not asked, since os.access says yes to root even on a
+    read-only file system."""
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".fdrl-", dir=folder)
+    except OSError:
+        return False
+    os.close(fd)
+    os.unlink(probe)
+    return True
 
 
 def _non_negative_int(text: str) -> int:

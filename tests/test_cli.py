@@ -90,7 +90,7 @@ def test_default_out_is_checked_before_anything_runs(tmp_path, monkeypatch, caps
 def test_out_on_a_file_system_that_refuses_writes_exits_2(capsys):
     # os.access says /proc is writable to root; only making something there tells
     for argv, needle in ((["run", "--out", "/proc/fdrl-runs"], "'/proc/fdrl-runs': cannot write in /proc"),
-                         (["bench", "--out", "/proc/rows.json"], "'/proc/rows.json': cannot write it")):
+                         (["bench", "--out", "/proc/rows.json"], "'/proc/rows.json': cannot write in /proc")):
         with pytest.raises(SystemExit) as exc:
             main(argv)
         assert exc.value.code == 2
