@@ -23,8 +23,9 @@ def _run_control(p: argparse.ArgumentParser, out_default: str) -> None:
     # the default is checked in main, once --compile-only (which writes nothing) is known
     p.add_argument("--out", type=_folder, default=None, help=f"folder of the run folders (default: {out_default})")
     p.add_argument("--no-progress", action="store_true", help="no live progress bar; one line per chunk")
-    p.add_argument("--force", action="store_true", help="rerun finished cells and start unfinished ones over")
-    p.add_argument("--resume", action="store_true", help="continue unfinished cells from their last checkpoint")
+    restart = p.add_mutually_exclusive_group()  # together they would both keep and delete the checkpoints
+    restart.add_argument("--force", action="store_true", help="rerun finished cells and start unfinished ones over")
+    restart.add_argument("--resume", action="store_true", help="continue unfinished cells from their last checkpoint")
     p.add_argument("--checkpoint-every", type=_non_negative_int, default=0, metavar="ROUNDS",
                    help="save the whole round state every ROUNDS rounds (default 0: only on Ctrl-C)")
     p.add_argument("--tensorboard", action="store_true", help="also write TensorBoard event files (tensorboardX)")

@@ -250,6 +250,8 @@ def plan_group(group: list[Cell], out_root: str | Path, *, force: bool = False, 
                checkpoint_every: int = 0, console: Console | None = None, devices: int | None = None) -> Plan | None:
     """Check the group's folders and build its program; None when every cell is finished (and not forced).
     `devices`: shard the clients over that many devices (default: all, when there are several)."""
+    if force and resume:
+        raise RunError("force and resume: choose one (force starts the cells over, resume continues them)")
     console = console or Console()
     folders = [RunFolder(Path(out_root) / safe_name(c.name)) for c in group]
     todo = [(c, f) for c, f in zip(group, folders) if force or not f.finished(c.config.to_dict())]

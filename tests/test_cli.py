@@ -29,6 +29,7 @@ from fdrl_jax.config import Config, ConfigError, parse_method, validate
         (["--clients", "abc"], "argument --clients: expected an integer, got 'abc'"),
         (["--aux.l1", "both"], "aux.l1: got 'both'; allowed: td, literal"),
         (["--bogus"], "unrecognized arguments: --bogus"),
+        (["--force", "--resume"], "argument --resume: not allowed with argument --force"),
     ],
 )
 def test_bad_arguments_exit_2_with_one_line(tmp_path, capsys, argv, needle):

@@ -66,6 +66,12 @@ def test_bad_table_arguments_exit_2(capsys, tmp_path):
     assert not (tmp_path / "t").exists()
 
 
+def test_force_and_resume_together_are_refused_before_anything_is_written(tmp_path):
+    with pytest.raises(RunError, match=r"^force and resume: choose one"):
+        run_group([Cell("r", small_config(**TINY))], tmp_path / "out", progress=False, force=True, resume=True)
+    assert not (tmp_path / "out").exists()
+
+
 @pytest.mark.parametrize("n_cells", [1, 2])
 def test_resumed_run_equals_the_uninterrupted_one_exactly(tmp_path, monkeypatch, n_cells):
     config = small_config(**TINY)
