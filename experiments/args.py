@@ -15,6 +15,10 @@ from typing import Any
 
 
 class OneLineParser(argparse.ArgumentParser):
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("allow_abbrev", False)  # no flag is taken for another it begins (--task for --tasks)
+        super().__init__(*args, **kwargs)
+
     def error(self, message: str):  # noqa: D401 - argparse's hook
         sys.stderr.write(f"{self.prog}: error: {message}\n")
         raise SystemExit(2)

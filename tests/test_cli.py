@@ -30,6 +30,7 @@ from fdrl_jax.config import Config, ConfigError, parse_method, validate
         (["--aux.l1", "both"], "aux.l1: got 'both'; allowed: td, literal"),
         (["--bogus"], "unrecognized arguments: --bogus"),
         (["--force", "--resume"], "argument --resume: not allowed with argument --force"),
+        (["--client", "5"], "unrecognized arguments: --client 5"),  # a prefix is not the flag it begins
     ],
 )
 def test_bad_arguments_exit_2_with_one_line(tmp_path, capsys, argv, needle):
