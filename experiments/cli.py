@@ -8,7 +8,6 @@ what is allowed; nothing is written before the whole configuration has been vali
 from __future__ import annotations
 
 import argparse
-import importlib
 import os
 import signal
 import sys
@@ -17,6 +16,7 @@ from pathlib import Path
 
 from fdrl_jax.config import Config, ConfigError, validate
 from experiments.args import OneLineParser, add_dataclass_flags, build_dataclass
+from experiments.store import tensorboard_missing
 
 
 def _run_control(p: argparse.ArgumentParser, out_default: str) -> None:
@@ -304,8 +304,8 @@ def main(argv: list[str] | None = None) -> int:
                 _folder(out)  # the default, when no --out was given (an explicit one was checked by argparse)
             except argparse.ArgumentTypeError as err:
                 raise ConfigError("out", str(err)) from None
-            if control["tensorboard"] and not _importable("tensorboardX"):
-                raise ConfigError("tensorboard", "needs tensorboardX: pip install 'fdrl_jax[tensorboard]'")
+            if control["tensorboard"] and (why := tensorboard_missing()):
+                raise ConfigError("tensorboard", why)
     except ConfigError as err:
         sys.stderr.write(f"{prog}: error: {err}\n")
         return 2
@@ -355,14 +355,6 @@ def _bench_stopped(prog: str, err: BaseException, out: str | None) -> int:
         return 130
     sys.stderr.write(f"{prog}: error: {_os_error(err)}{kept}\n")
     return 2
-
-
-def _importable(module: str) -> bool:
-    try:
-        importlib.import_module(module)
-    except ImportError:
-        return False
-    return True
 
 
 def _seeds(n: int) -> int:

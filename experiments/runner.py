@@ -41,7 +41,8 @@ from fdrl_jax.round import make_chunk_fn, make_federation
 from fdrl_jax.strategies import make_strategy
 from experiments.checkpoint import Checkpoints
 from experiments.memory import device_memory_limit, on_out_of_memory, over_device_limit, program_bytes
-from experiments.store import FINAL_WINDOW, RunFolder, final_return, per_round_returns, safe_name
+from experiments.store import (FINAL_WINDOW, RunFolder, final_return, per_round_returns, safe_name,
+                               tensorboard_missing)
 
 LOSS_NAMES = ("critic_loss", "actor_loss", "q", "aux_l1", "aux_l2")
 
@@ -174,11 +175,14 @@ def _meta(cell: Cell, strategy, agent, buffer, group: list[Cell]) -> dict:
     }
 
 
+def _check_tensorboard(wanted: bool) -> None:  # before anything is compiled or written
+    if wanted and (why := tensorboard_missing()):
+        raise RunError(f"--tensorboard {why}")
+
+
 def _tensorboard(folder: Path):
-    try:
-        from tensorboardX import SummaryWriter
-    except ImportError as err:
-        raise RunError("--tensorboard needs tensorboardX: pip install 'fdrl_jax[tensorboard]'") from err
+    from tensorboardX import SummaryWriter  # present: run_group checked before writing anything
+
     return SummaryWriter(str(folder / "tensorboard"))
 
 
@@ -411,6 +415,7 @@ def run_group(group: list[Cell], out_root: str | Path, *, force: bool = False, r
     existing summaries included). `on_chunk(rounds_done)` is called as each chunk's results arrive; a
     KeyboardInterrupt raised there is handled as Ctrl-C is (tests use it to interrupt at a given round).
     `plan`/`compiled`: the group's plan and a future of its `timed_compile`, when made ahead (run_cells)."""
+    _check_tensorboard(tensorboard)
     console = console or Console()
     if plan is None:
         parts = plan_to_fit(group, out_root, console, force=force, resume=resume,
@@ -607,6 +612,7 @@ def run_cells(cells: list[Cell], out_root: str | Path, compile_workers: int | No
 
     All groups are traced first and compiled ahead in a thread pool (`compile_workers`, default: the CPU
     count), so that a table of many programs compiles in parallel while the first groups already run."""
+    _check_tensorboard(kw.get("tensorboard", False))
     summaries, errors = [], []
     console = kw.setdefault("console", Console())
     planned = []

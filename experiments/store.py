@@ -28,6 +28,15 @@ def write_json(path: str | Path, data: Any) -> None:
     tmp.replace(path)
 
 
+def tensorboard_missing() -> str | None:
+    """Why `--tensorboard` cannot write its event files (tensorboardX does not import), or None."""
+    try:
+        import tensorboardX  # noqa: F401
+    except ImportError:
+        return "needs tensorboardX: pip install 'fdrl_jax[tensorboard]'"
+    return None
+
+
 def safe_name(name: str) -> str:
     """A run's folder name: one path component, not hidden. Leading dots become underscores too, so that
     `--name ..` cannot write into the folder above the runs."""

@@ -119,6 +119,15 @@ def test_tensorboard_without_tensorboardx_exits_2_before_anything_runs(tmp_path,
     err = capsys.readouterr().err
     assert "fdrl run: error: tensorboard: needs tensorboardX: pip install 'fdrl_jax[tensorboard]'" in err
     assert not any(tmp_path.iterdir())
+    # the library's callers too: before anything is compiled or written
+    from experiments.runner import Cell, RunError, run_cells, run_group
+    from tests.helpers import small_config
+
+    cell = Cell("r", small_config(rounds=1, local_steps=2, clients=2))
+    for run in (run_group, run_cells):
+        with pytest.raises(RunError, match=r"^--tensorboard needs tensorboardX: pip install"):
+            run([cell], tmp_path / "out", progress=False, tensorboard=True)
+    assert not (tmp_path / "out").exists()
 
 
 def test_version_names_the_library_and_jax(capsys):
