@@ -175,8 +175,10 @@ def _meta(cell: Cell, strategy, agent, buffer, group: list[Cell]) -> dict:
     }
 
 
-def _check_tensorboard(wanted: bool) -> None:  # before anything is compiled or written
-    if wanted and (why := tensorboard_missing()):
+def _check_controls(force: bool, resume: bool, tensorboard: bool) -> None:  # before anything is compiled or written
+    if force and resume:
+        raise RunError("force and resume: choose one (force starts the cells over, resume continues them)")
+    if tensorboard and (why := tensorboard_missing()):
         raise RunError(f"--tensorboard {why}")
 
 
@@ -254,8 +256,6 @@ def plan_group(group: list[Cell], out_root: str | Path, *, force: bool = False, 
                checkpoint_every: int = 0, console: Console | None = None, devices: int | None = None) -> Plan | None:
     """Check the group's folders and build its program; None when every cell is finished (and not forced).
     `devices`: shard the clients over that many devices (default: all, when there are several)."""
-    if force and resume:
-        raise RunError("force and resume: choose one (force starts the cells over, resume continues them)")
     console = console or Console()
     folders = [RunFolder(Path(out_root) / safe_name(c.name)) for c in group]
     todo = [(c, f) for c, f in zip(group, folders) if force or not f.finished(c.config.to_dict())]
@@ -415,7 +415,7 @@ def run_group(group: list[Cell], out_root: str | Path, *, force: bool = False, r
     existing summaries included). `on_chunk(rounds_done)` is called as each chunk's results arrive; a
     KeyboardInterrupt raised there is handled as Ctrl-C is (tests use it to interrupt at a given round).
     `plan`/`compiled`: the group's plan and a future of its `timed_compile`, when made ahead (run_cells)."""
-    _check_tensorboard(tensorboard)
+    _check_controls(force, resume, tensorboard)
     console = console or Console()
     if plan is None:
         parts = plan_to_fit(group, out_root, console, force=force, resume=resume,
@@ -612,7 +612,7 @@ def run_cells(cells: list[Cell], out_root: str | Path, compile_workers: int | No
 
     All groups are traced first and compiled ahead in a thread pool (`compile_workers`, default: the CPU
     count), so that a table of many programs compiles in parallel while the first groups already run."""
-    _check_tensorboard(kw.get("tensorboard", False))
+    _check_controls(*(kw.get(k, False) for k in ("force", "resume", "tensorboard")))
     summaries, errors = [], []
     console = kw.setdefault("console", Console())
     planned = []

@@ -67,8 +67,9 @@ def test_bad_table_arguments_exit_2(capsys, tmp_path):
 
 
 def test_force_and_resume_together_are_refused_before_anything_is_written(tmp_path):
-    with pytest.raises(RunError, match=r"^force and resume: choose one"):
-        run_group([Cell("r", small_config(**TINY))], tmp_path / "out", progress=False, force=True, resume=True)
+    for run in (run_group, run_cells):
+        with pytest.raises(RunError, match=r"^force and resume: choose one"):
+            run([Cell("r", small_config(**TINY))], tmp_path / "out", progress=False, force=True, resume=True)
     assert not (tmp_path / "out").exists()
 
 
