@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import json
 import os
 import platform
 import shutil
@@ -41,8 +40,8 @@ from fdrl_jax.round import make_chunk_fn, make_federation
 from fdrl_jax.strategies import make_strategy
 from experiments.checkpoint import Checkpoints
 from experiments.memory import device_memory_limit, on_out_of_memory, over_device_limit, program_bytes
-from experiments.store import (FINAL_WINDOW, RunFolder, final_return, per_round_returns, safe_name,
-                               tensorboard_missing)
+from experiments.record import CellRecord
+from experiments.store import RunFolder, safe_name, tensorboard_missing
 
 LOSS_NAMES = ("critic_loss", "actor_loss", "q", "aux_l1", "aux_l2")
 
@@ -180,12 +179,6 @@ def _check_controls(force: bool, resume: bool, tensorboard: bool) -> None:  # be
         raise RunError("force and resume: choose one (force starts the cells over, resume continues them)")
     if tensorboard and (why := tensorboard_missing()):
         raise RunError(f"--tensorboard {why}")
-
-
-def _tensorboard(folder: Path):
-    from tensorboardX import SummaryWriter  # present: run_group checked before writing anything
-
-    return SummaryWriter(str(folder / "tensorboard"))
 
 
 class Plan(NamedTuple):
@@ -381,6 +374,23 @@ def _restore_newest_readable(plan: Plan, checkpoints: list[Checkpoints], seeds: 
                    "why is said above); --force starts over, deleting them")
 
 
+def _initial_state(plan: Plan, checkpoints: list[Checkpoints], resume: bool, console: Console) -> tuple[int, Any]:
+    """(first round to run, round state): with --resume, the newest round that every cell's checkpoints
+    hold and that reads back; else a fresh initial state from round 0."""
+    names = ", ".join(c.name for c, _ in plan.todo)
+    if resume and checkpoints and all(ck.latest() is not None for ck in checkpoints):
+        common = set.intersection(*(set(ck.manager.all_steps()) for ck in checkpoints))
+        if not common:
+            raise RunError(f"--resume: the checkpoints of {names} share no round")
+        seeds = [c.config.seeds for c, _ in plan.todo]
+        start, state = _restore_newest_readable(plan, checkpoints, seeds, sorted(common, reverse=True), names, console)
+        console.print(f"resuming {names} at round {start + 1}")
+        return start, state
+    if resume and any(f.started() for _, f in plan.todo):
+        console.print("[yellow]--resume: no checkpoint found; starting over[/]")
+    return 0, plan.init(*plan.init_args)
+
+
 def restore_runs(plan: Plan, checkpoints: list[Checkpoints], seeds: list[int], step: int) -> Any:
     """The group's round state from its cells' checkpoints at `step`, each restored straight into its
     place (shapes and shardings from `plan.abstract`, no initial state built first) and joined leaf by
@@ -443,50 +453,33 @@ def run_group(group: list[Cell], out_root: str | Path, *, force: bool = False, r
     compiled, compile_s = compiled.result() if compiled is not None else timed_compile(lower_plan(plan))
     check_fits(plan, compiled)  # before any state is made or folder written to
 
-    start, state = 0, None
     if force and not resume:  # started over: a later --resume must not find the old run's checkpoints
         if jax.process_index() == 0:
             for _, f in todo:
                 shutil.rmtree(f.checkpoint_path, ignore_errors=True)
         if jax.process_count() > 1:
             multihost_utils.sync_global_devices("fdrl: old checkpoints removed")
-    # everything opened from here (checkpoint managers, logs, writers) is closed by the one `finally` below,
-    # whichever step fails: a resume that cannot read, an initial state too large for the device, a full disk
-    checkpoints, logs, writers = [], [], []
-    try:
-        if checkpoint_every or resume:
-            for _, f in todo:  # one by one, so that those made before a failing one are closed too
-                checkpoints.append(Checkpoints(f.checkpoint_path))
-        if resume and all(ck.latest() is not None for ck in checkpoints):
-            steps = [set(ck.manager.all_steps()) for ck in checkpoints]
-            common = set.intersection(*steps)
-            if not common:
-                raise RunError(f"--resume: the checkpoints of {', '.join(c.name for c, _ in todo)} share no round")
-            start, state = _restore_newest_readable(plan, checkpoints, seeds, sorted(common, reverse=True), names,
-                                                     console)
-            console.print(f"resuming {', '.join(c.name for c, _ in todo)} at round {start + 1}")
-        elif resume and any(f.started() for _, f in todo):
-            console.print("[yellow]--resume: no checkpoint found; starting over[/]")
-        if state is None:
-            state = plan.init(*plan.init_args)
+    primary = jax.process_index() == 0  # multi-host: every process computes, process 0 alone writes files
+    # what is opened from here (checkpoint managers, logs, writers) is closed on leaving this block, whichever
+    # step fails: a resume that cannot read, an initial state too large for the device, a full disk
+    with contextlib.ExitStack() as opened:
+        def checkpoints_of_todo():  # entered one by one, so that those made before a failing one are closed too
+            return [opened.enter_context(contextlib.closing(Checkpoints(f.checkpoint_path))) for _, f in todo]
+
+        checkpoints = checkpoints_of_todo() if checkpoint_every or resume else []
+        start, state = _initial_state(plan, checkpoints, resume, console)
 
         # run 0, client 0: sparsity and buffer size (gathered to every process when the clients are sharded)
         first = sharding.gather(lambda c: jax.tree.map(lambda x: x[0, 0], c), state.clients, plan.shardings)
-        agent0, buffer0 = first.agent, first.buffer
-        primary = jax.process_index() == 0  # multi-host: every process computes, process 0 alone writes files
         if not primary:
             console = Console(quiet=True)
-        per_round, last_row = [], []
+        records = []
         for (c, f), s in zip(todo, seeds):
             if primary:
                 f.path.mkdir(parents=True, exist_ok=True)
                 f.summary_path.unlink(missing_ok=True)  # a forced or resumed cell is unfinished until its new summary
-                f.write_json("config.json", _meta(c, strategy, agent0, buffer0, group))
-            rows = f.truncate_rows(start) if primary else f.rows(start)
-            per_round.append(per_round_returns(rows, s))
-            last_row.append(rows[-1] if rows else None)
-            logs.append(f.metrics_path.open("a") if primary else open(os.devnull, "w"))
-            writers.append(_tensorboard(f.path) if tensorboard and primary else None)
+                f.write_json("config.json", _meta(c, strategy, first.agent, first.buffer, group))
+            records.append(opened.enter_context(CellRecord(f, s, start, primary, tensorboard)))
         steady_s, steady_rounds = 0.0, 0
         steps_per_round = local_steps(config) * config.clients * sum(seeds)
         columns = [TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total} rounds"),
@@ -526,16 +519,11 @@ def run_group(group: list[Cell], out_root: str | Path, *, force: bool = False, r
                 n = min(chunk_rounds, config.rounds - chunk_start)
                 bad = first_non_finite(jax.tree.map(lambda x: x[:, :n], metrics))
                 n_ok = n if bad is None else bad[2]
-                for j, (c, _) in enumerate(todo):
+                for j, record in enumerate(records):
                     for i in range(n_ok):
-                        rows = [_round_record(metrics, offsets[j] + s, i, s, chunk_start + i) for s in range(seeds[j])]
-                        logs[j].write("".join(json.dumps(r) + "\n" for r in rows))
-                        per_round[j].append(np.array([r["eval_return"] for r in rows]))
-                        last_row[j] = rows[0]
-                        if writers[j] is not None:
-                            for r in rows:
-                                writers[j].add_scalar(f"eval_return/seed{r['seed']}", r["eval_return"], r["round"] + 1)
-                    logs[j].flush()
+                        record.add([_round_record(metrics, offsets[j] + s, i, s, chunk_start + i)
+                                    for s in range(seeds[j])])
+                    record.flush()
                 if bad is not None:
                     name, run, i, client = bad
                     j = int(np.searchsorted(offsets, run, side="right") - 1)
@@ -548,12 +536,12 @@ def run_group(group: list[Cell], out_root: str | Path, *, force: bool = False, r
                     speed = f"{steady_rounds * steps_per_round / steady_s:,.0f} env steps/s"
                 else:
                     speed = ""
-                ret = np.mean(per_round[0][-1])
+                ret = np.mean(records[0].per_round[-1])
                 bar.update(task, completed=done, speed=speed, ret=f"{ret:.1f}")
                 if not progress:
                     console.print(f"round {done:4d}/{config.rounds}  return {ret:9.2f}  {speed}")
                 if interrupted and not checkpoints and not getattr(env.task, "host", False):
-                    checkpoints = [Checkpoints(f.checkpoint_path) for _, f in todo]  # Ctrl-C always saves
+                    checkpoints = checkpoints_of_todo()  # Ctrl-C always saves
                 if checkpoints and (interrupted or done - last_saved >= checkpoint_every or done == config.rounds):
                     save(done)
                     last_saved = done
@@ -562,44 +550,22 @@ def run_group(group: list[Cell], out_root: str | Path, *, force: bool = False, r
                                       if checkpoints else f"interrupted after round {done}; the rounds so far are "
                                       f"in metrics.jsonl ({config.task} runs on the host: no checkpoint)",
                                       signal.SIGTERM if signal.SIGTERM in requested else signal.SIGINT)
-    finally:
-        for log in logs:
-            log.close()
-        for w in writers:
-            if w is not None:
-                w.close()
-        for ck in checkpoints:
-            ck.close()
 
     wall = time.perf_counter() - t_start
+    run_stats = {
+        "wall_seconds": wall,
+        "compile_seconds": compile_s,
+        "rounds_per_second": steady_rounds / steady_s if steady_s > 0 else None,
+        "client_updates_per_second": steady_rounds * steps_per_round / steady_s if steady_s > 0 else None,
+        "batched_runs": sum(seeds),
+        "resumed_at_round": start or None,
+        "device": str(jax.devices()[0].device_kind),
+    }
     summaries = []
-    for j, ((c, f), s) in enumerate(zip(todo, seeds)):
-        finals = final_return(np.stack(per_round[j]))
-        last = last_row[j]
-        summary = {
-            "label": c.config.label,
-            "task": c.config.task,
-            "obs_noise": c.config.env.obs_noise,
-            "final_return_mean": float(finals.mean()),
-            "final_return_std": float(finals.std()),
-            "final_return_seeds": [float(x) for x in finals],
-            "final_window": min(FINAL_WINDOW, config.rounds),
-            "wall_seconds": wall,
-            "compile_seconds": compile_s,
-            "rounds_per_second": steady_rounds / steady_s if steady_s > 0 else None,
-            "client_updates_per_second": steady_rounds * steps_per_round / steady_s if steady_s > 0 else None,
-            "batched_runs": sum(seeds),
-            "resumed_at_round": start or None,
-            "device": str(jax.devices()[0].device_kind),
-            "rounds": config.rounds,
-            **{k: last[k] for k in ("upload_bytes_dense", "upload_bytes_sparse", "download_bytes_dense",
-                                    "download_bytes_sparse")},
-            "run_dir": str(f.path),
-        }
-        if primary:
-            f.write_json("summary.json", summary)
+    for (c, f), record in zip(todo, records):
+        summary = record.summary(c.config, run_stats)
         summaries.append(summary)
-        std = f" ± {summary['final_return_std']:.2f}" if s > 1 else ""
+        std = f" ± {summary['final_return_std']:.2f}" if c.config.seeds > 1 else ""
         console.print(f"[bold]{c.name}[/] final return (mean of the last {summary['final_window']} rounds): "
                       f"{summary['final_return_mean']:.2f}{std}   wall {wall:.1f} s (compile {compile_s:.1f} s) → {f.path}")
     fresh = {c.name: summary for (c, _), summary in zip(todo, summaries)}
@@ -612,7 +578,7 @@ def run_cells(cells: list[Cell], out_root: str | Path, compile_workers: int | No
 
     All groups are traced first and compiled ahead in a thread pool (`compile_workers`, default: the CPU
     count), so that a table of many programs compiles in parallel while the first groups already run."""
-    _check_controls(*(kw.get(k, False) for k in ("force", "resume", "tensorboard")))
+    _check_controls(kw.get("force", False), kw.get("resume", False), kw.get("tensorboard", False))
     summaries, errors = [], []
     console = kw.setdefault("console", Console())
     planned = []
