@@ -13,6 +13,7 @@ import signal
 import sys
 import tempfile
 from pathlib import Path
+from typing import Any, Callable
 
 from fdrl_jax.config import Config, ConfigError, validate
 from experiments.args import OneLineParser, add_dataclass_flags, build_dataclass
@@ -135,6 +136,7 @@ def _parser() -> OneLineParser:
     bench.add_argument("--solver", choices=["brax", "fast"], default="brax",
                        help="MJX solver settings (envs/mujoco.py: SOLVERS; default: brax)")
     bench.add_argument("--out", type=_json_file, default=None, help="JSON file for the rows")
+    parser.commands = sub.choices  # main: an unknown flag is reported by its command's parser
     return parser
 
 
@@ -234,8 +236,11 @@ def _positive_ints(text: str) -> list[int]:
 
 def main(argv: list[str] | None = None) -> int:
     parser = _parser()
-    args = vars(parser.parse_args(argv))
+    namespace, unknown = parser.parse_known_args(argv)
+    args = vars(namespace)
     command = args.pop("command")
+    if unknown:  # "fdrl run: error: ...", as the command's other flag errors are, not "fdrl: error: ..."
+        parser.commands.get(command, parser).error(f"unrecognized arguments: {' '.join(unknown)}")
     if command is None:
         parser.print_help()
         return 2
@@ -243,15 +248,8 @@ def main(argv: list[str] | None = None) -> int:
         from envs import TaskUnavailable
         from experiments.bench_envs import main_bench
 
-        try:
-            main_bench(args["tasks"], args["batches"], args["steps"], args["repeats"], args["out"], args["backend"],
-                       args["solver"])
-        except TaskUnavailable as err:
-            sys.stderr.write(f"fdrl bench-envs: error: {err}\n")
-            return 2
-        except (KeyboardInterrupt, OSError) as err:
-            return _bench_stopped("fdrl bench-envs", err, args["out"])
-        return 0
+        return _bench("fdrl bench-envs", args["out"], (TaskUnavailable,), lambda: main_bench(
+            args["tasks"], args["batches"], args["steps"], args["repeats"], args["out"], args["backend"], args["solver"]))
     if command == "bench":
         from fdrl_jax.config import EnvConfig, TD3Config
 
@@ -266,16 +264,10 @@ def main(argv: list[str] | None = None) -> int:
         from experiments.bench_sb3 import PeerUnavailable
         from fdrl_jax.sharding import ShardingError
 
-        try:
-            main_bench(config, args["clients"], args["seeds"], args["steps"], args["repeats"], args["plain"],
-                       args["out"], args["peer"], args["peer_steps"], args["devices"],
-                       args["pieces"])
-        except (TaskUnavailable, PeerUnavailable, ShardingError, ConfigError) as err:
-            sys.stderr.write(f"fdrl bench: error: {err}\n")
-            return 2
-        except (KeyboardInterrupt, OSError) as err:
-            return _bench_stopped("fdrl bench", err, args["out"])
-        return 0
+        return _bench("fdrl bench", args["out"], (TaskUnavailable, PeerUnavailable, ShardingError, ConfigError),
+                      lambda: main_bench(config, args["clients"], args["seeds"], args["steps"], args["repeats"],
+                                         args["plain"], args["out"], args["peer"], args["peer_steps"], args["devices"],
+                                         args["pieces"]))
     if command == "report":
         return _report(args["folder"], args["out"], args["iqm"], not args["no_plots"])
     control = {k: args.pop(k) for k in ("no_progress", "force", "resume", "checkpoint_every", "tensorboard", "devices",
@@ -346,15 +338,23 @@ def _os_error(err: OSError) -> str:
     return f"{err.filename}: {err.strerror}" if err.filename and err.strerror else str(err)
 
 
-def _bench_stopped(prog: str, err: BaseException, out: str | None) -> int:
-    """Ctrl-C or a failed write in a benchmark: one line; the rows measured before it are in `out`
-    (rewritten whole after each one, by rename)."""
-    kept = f"; the rows measured before it are in {out}" if out and Path(out).exists() else ""
-    if isinstance(err, KeyboardInterrupt):
-        sys.stderr.write(f"{prog}: interrupted{kept}\n")
-        return 130
-    sys.stderr.write(f"{prog}: error: {_os_error(err)}{kept}\n")
-    return 2
+def _bench(prog: str, out: str | None, refused: tuple[type[Exception], ...], measure: Callable[[], Any]) -> int:
+    """Run a benchmark: an error of `refused` (a task or peer not available here, ...) is one line and
+    status 2; so are Ctrl-C (130) and a failed write, which say where the rows measured before it are
+    (`out` is rewritten whole after each row, by rename)."""
+    try:
+        measure()
+    except refused as err:
+        sys.stderr.write(f"{prog}: error: {err}\n")
+        return 2
+    except (KeyboardInterrupt, OSError) as err:
+        kept = f"; the rows measured before it are in {out}" if out and Path(out).exists() else ""
+        if isinstance(err, KeyboardInterrupt):
+            sys.stderr.write(f"{prog}: interrupted{kept}\n")
+            return 130
+        sys.stderr.write(f"{prog}: error: {_os_error(err)}{kept}\n")
+        return 2
+    return 0
 
 
 def _seeds(n: int) -> int:

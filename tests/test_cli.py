@@ -28,9 +28,9 @@ from fdrl_jax.config import Config, ConfigError, parse_method, validate
         (["--clients", "0"], "clients: got 0; must be an integer >= 1"),
         (["--clients", "abc"], "argument --clients: expected an integer, got 'abc'"),
         (["--aux.l1", "both"], "aux.l1: got 'both'; allowed: td, literal"),
-        (["--bogus"], "unrecognized arguments: --bogus"),
+        (["--bogus"], "fdrl run: error: unrecognized arguments: --bogus"),  # said by the command, as the others
         (["--force", "--resume"], "argument --resume: not allowed with argument --force"),
-        (["--client", "5"], "unrecognized arguments: --client 5"),  # a prefix is not the flag it begins
+        (["--client", "5"], "fdrl run: error: unrecognized arguments: --client 5"),  # a prefix is not the flag it begins
     ],
 )
 def test_bad_arguments_exit_2_with_one_line(tmp_path, capsys, argv, needle):
