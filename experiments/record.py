@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from fdrl_jax.config import Config
 from experiments.store import FINAL_WINDOW, RunFolder, final_return, per_round_returns
 
 
@@ -59,7 +60,7 @@ class CellRecord:
         if self._writer is not None:
             self._writer.close()
 
-    def summary(self, config, run_stats: dict[str, Any]) -> dict:
+    def summary(self, config: Config, run_stats: dict[str, Any]) -> dict:
         """The cell's summary (written to summary.json by the primary process): its final returns, the
         group's `run_stats` (timings, device) and the last round's communication bytes."""
         finals = final_return(np.stack(self.per_round))
