@@ -68,3 +68,32 @@ def test_a_writer_that_cannot_open_closes_the_log_it_opened(tmp_path, monkeypatc
     with pytest.raises(OSError, match="no space left"):
         CellRecord(folder, seeds=1, start=0, tensorboard=True)
     assert len(opened) == 1 and opened[0].closed
+
+
+def _scalars(folder):
+    """(tag, step, value) of every scalar in the TensorBoard event files under `folder` (TFRecord framing:
+    a little-endian uint64 length, its crc, the record, its crc)."""
+    import struct
+
+    from tensorboardX.proto import event_pb2  # tensorboardX: a dependency of brax, so always installed
+
+    out = []
+    for path in sorted(folder.rglob("events.out.tfevents.*")):
+        data, at = path.read_bytes(), 0
+        while at < len(data):
+            (n,) = struct.unpack("<Q", data[at:at + 8])
+            event = event_pb2.Event.FromString(data[at + 12:at + 12 + n])
+            out += [(v.tag, event.step, v.simple_value) for v in event.summary.value]
+            at += 12 + n + 4
+    return out
+
+
+def test_tensorboard_gets_each_seeds_return_at_its_round_counted_from_one(tmp_path):
+    folder = RunFolder(tmp_path / "cell")
+    folder.path.mkdir()
+    with CellRecord(folder, seeds=2, start=0, tensorboard=True) as record:
+        record.add([_row(0, 0, -3.5), _row(0, 1, 4.0)])
+        record.add([_row(1, 0, -1.5), _row(1, 1, 6.0)])
+    assert sorted(_scalars(folder.path / "tensorboard")) == [
+        ("eval_return/seed0", 1, -3.5), ("eval_return/seed0", 2, -1.5),
+        ("eval_return/seed1", 1, 4.0), ("eval_return/seed1", 2, 6.0)]
