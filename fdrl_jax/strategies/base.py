@@ -85,6 +85,21 @@ def average_network(variables: dict, weights: jax.Array, mode: str = "mean") -> 
     return {"params": summed, "masks": masks}
 
 
+def first_upload(upload: Callable) -> Callable:
+    """`init_server` of the methods with one global model: client 0's upload (every client starts from
+    the same networks, so any one would do)."""
+    return lambda clients: {"global": jax.tree.map(lambda x: x[0], jax.vmap(upload)(clients))}
+
+
+def average_each_network(average: str = "mean") -> Callable:
+    """`aggregate` of the methods whose payload is networks only, each averaged (`average_network`),
+    and whose server keeps nothing but the last global model (see `record_global`)."""
+    def aggregate(server: Any, payloads: dict, weights: jax.Array) -> tuple[Any, dict]:
+        return server, {name: average_network(v, weights, average) for name, v in payloads.items()}
+
+    return aggregate
+
+
 def record_global(server: Any, global_payload: dict, payloads: dict) -> tuple[Any, dict]:
     """`commit` of the methods whose server keeps only the last global model."""
     return {"global": global_payload}, global_payload

@@ -19,8 +19,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from fdrl_jax.strategies.base import (Strategy, adopt_global, average_network, broadcast_global_actor,
-                                      record_global)
+from fdrl_jax.strategies.base import (Strategy, adopt_global, average_each_network, broadcast_global_actor,
+                                      first_upload, record_global)
 from fdrl_jax.strategies.frl import sample_weights
 
 
@@ -77,12 +77,6 @@ def make_fedkl(average: str = "mean", policy_std: float = 0.1, kl_target: float 
     def upload(client, server=None):
         return {"actor": client.agent.actor.variables, "critic": client.agent.critic.variables}
 
-    def init_server(clients):
-        return {"global": jax.tree.map(lambda x: x[0], jax.vmap(upload)(clients))}
-
-    def aggregate(server, payloads, weights):
-        return server, {name: average_network(v, weights, average) for name, v in payloads.items()}
-
     def download(client, global_payload, server):
         client = adopt_global(client, global_payload, reset_targets=True)
         g = global_payload["actor"]["params"]
@@ -90,9 +84,9 @@ def make_fedkl(average: str = "mean", policy_std: float = 0.1, kl_target: float 
 
     return Strategy(
         name="fedkl",
-        init_server=init_server,
+        init_server=first_upload(upload),
         upload=upload,
-        aggregate=aggregate,
+        aggregate=average_each_network(average),
         download=download,
         eval_actor=broadcast_global_actor,
         commit=record_global,

@@ -10,8 +10,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from fdrl_jax.strategies.base import (Strategy, adopt_global, average_network, broadcast_global_actor,
-                                      record_global, uniform_weights)
+from fdrl_jax.strategies.base import (Strategy, adopt_global, average_each_network, broadcast_global_actor,
+                                      first_upload, record_global, uniform_weights)
 
 
 def sample_weights(clients) -> jax.Array:
@@ -31,20 +31,11 @@ def make_frl(average: str = "mean") -> Strategy:
             "critic_target": {"params": agent.critic_target, "masks": agent.critic.masks},
         }
 
-    def init_server(clients):
-        payloads = jax.vmap(upload)(clients)
-        return {"global": jax.tree.map(lambda x: x[0], payloads)}
-
-    def aggregate(server, payloads, weights):
-        # all four entries are networks (targets gated by the online masks)
-        global_payload = {n: average_network(v, weights, average) for n, v in payloads.items()}
-        return server, global_payload
-
     return Strategy(
         name="frl",
-        init_server=init_server,
+        init_server=first_upload(upload),
         upload=upload,
-        aggregate=aggregate,
+        aggregate=average_each_network(average),  # all four entries are networks (targets gated by the online masks)
         download=lambda client, global_payload, server: adopt_global(client, global_payload, reset_targets=False),
         eval_actor=broadcast_global_actor,
         commit=record_global,

@@ -8,11 +8,10 @@ Jin's code rebuilt them [code]. The auxiliary model stays local.
 """
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 
-from fdrl_jax.strategies.base import (Strategy, adopt_global, average_network, broadcast_global_actor, record_global,
-                                      uniform_weights)
+from fdrl_jax.strategies.base import (Strategy, adopt_global, average_each_network, broadcast_global_actor,
+                                      first_upload, record_global, uniform_weights)
 
 
 def make_qavg(average: str = "mean", reset_buffers: bool = False) -> Strategy:
@@ -25,19 +24,11 @@ def make_qavg(average: str = "mean", reset_buffers: bool = False) -> Strategy:
         zero = jnp.zeros((), jnp.int32)
         return client.replace(buffer=client.buffer.replace(ptr=zero, size=zero))
 
-    def init_server(clients):
-        first = jax.tree.map(lambda x: x[0], jax.vmap(upload)(clients))
-        return {"global": first}
-
-    def aggregate(server, payloads, weights):
-        global_payload = {name: average_network(v, weights, average) for name, v in payloads.items()}
-        return server, global_payload
-
     return Strategy(
         name="qavg",
-        init_server=init_server,
+        init_server=first_upload(upload),
         upload=upload,
-        aggregate=aggregate,
+        aggregate=average_each_network(average),
         download=lambda client, global_payload, server: emptied(adopt_global(client, global_payload, True)),
         eval_actor=broadcast_global_actor,
         commit=record_global,
