@@ -86,8 +86,9 @@ def average_network(variables: dict, weights: jax.Array, mode: str = "mean") -> 
 
 
 def first_upload(upload: Callable) -> Callable:
-    """`init_server` of the methods with one global model: client 0's upload (every client starts from
-    the same networks, so any one would do)."""
+    """`init_server` of the methods with one global model: client 0's upload. The clients share their
+    initial weights (each has its own masks), so client 0's networks stand for the global model until
+    the first aggregate replaces it."""
     return lambda clients: {"global": jax.tree.map(lambda x: x[0], jax.vmap(upload)(clients))}
 
 
