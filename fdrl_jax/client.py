@@ -63,19 +63,18 @@ def _record(metrics: dict, values: dict) -> dict:
 
 
 def drop_grow_agent(agent: AgentState, key: jax.Array, fraction: jax.Array) -> AgentState:
-    """Drop/grow every sparse network of the agent; Adam moments reset at the changed positions;
-    targets gated by the new masks."""
-
-    def one(net: SparseNet | None, k) -> SparseNet | None:
-        if net is None:
-            return None
-        params, masks, changed = sparse.drop_grow(k, net.params, net.masks, fraction)
+    """Drop/grow every sparse network of the agent (one select for all of them); Adam moments reset at
+    the changed positions; targets gated by the new masks."""
+    nets = {"actor": agent.actor, "critic": agent.critic, "aux": agent.aux}
+    keys = dict(zip(nets, jax.random.split(key, 3)))
+    present = [name for name, net in nets.items() if net is not None]
+    done = sparse.drop_grow_many([keys[n] for n in present], [nets[n].params for n in present],
+                                 [nets[n].masks for n in present], fraction)
+    for name, (params, masks, changed) in zip(present, done):
         keep = jax.tree.map(jnp.logical_not, changed)
-        opt_state = sparse.reset_moments(net.opt_state, params, keep)
-        return SparseNet({"params": params, "masks": masks}, opt_state)
-
-    ka, kc, kx = jax.random.split(key, 3)
-    actor, critic, aux = one(agent.actor, ka), one(agent.critic, kc), one(agent.aux, kx)
+        opt_state = sparse.reset_moments(nets[name].opt_state, params, keep)
+        nets[name] = SparseNet({"params": params, "masks": masks}, opt_state)
+    actor, critic, aux = nets["actor"], nets["critic"], nets["aux"]
     return agent.replace(
         actor=actor,
         critic=critic,

@@ -89,54 +89,107 @@ def smallest_k(scores: jax.Array, k: jax.Array) -> jax.Array:
     stable argsort). k is traced.
 
     A radix select rather than a sort: the k-th smallest key is found bit by bit, 32 counting passes over
-    the array, then one cumsum orders the ties. Sorting 65K weights took ~10x longer on CPU, and on GPUs
-    a sort is a long chain of passes too; this runs at every aggregation of ST and every drop/grow."""
-    key = _order_key(scores)
+    the array, then one cumsum orders the ties. A sort is a long chain of passes on CPUs and GPUs alike,
+    and this runs at every aggregation of ST and every drop/grow."""
+    return smallest_k_rows([scores[None]], [jnp.reshape(k, (1,))])[0][0]
 
-    def bit(i, kth):  # invariant: fewer than k keys lie below kth; the answer is in [kth, kth + 2 step)
+
+def smallest_k_rows(rows: list[jax.Array], ks: list[jax.Array]) -> list[jax.Array]:
+    """`smallest_k` of every row of several (rows_i, n_i) score arrays, each row with its own k (ks[i]:
+    (rows_i,)). Arrays of one length are stacked and selected together, and the 32 counting passes of all
+    of them run in ONE loop: XLA compiles every loop and every array's operations on their own, and
+    drop/grow and pruning held one select per layer of every network (their layers share a few lengths)."""
+    if not rows:
+        return []
+    lengths = sorted({r.shape[1] for r in rows})
+    groups = [[i for i, r in enumerate(rows) if r.shape[1] == n] for n in lengths]
+    keys = [_order_key(jnp.concatenate([rows[i] for i in g])) for g in groups]
+    ks = [jnp.concatenate([jnp.asarray(ks[i], jnp.int32) for i in g])[:, None] for g in groups]
+
+    def bit(i, kths):
         step = jnp.uint32(1) << (31 - i).astype(jnp.uint32)
-        return jnp.where(jnp.sum(key <= kth + (step - 1)) < k, kth + step, kth)
+        return tuple(jnp.where(jnp.sum(key <= kth + (step - 1), axis=-1, keepdims=True) < k, kth + step, kth)
+                     for key, kth, k in zip(keys, kths, ks))
 
-    kth = jax.lax.fori_loop(0, 32, bit, jnp.uint32(0))
+    kths = jax.lax.fori_loop(0, 32, bit, tuple(jnp.zeros((key.shape[0], 1), jnp.uint32) for key in keys))
+    out = [None] * len(rows)
+    for g, key, kth, k in zip(groups, keys, kths, ks):
+        picked, start = _below_or_tied(key, kth, k), 0
+        for i in g:
+            out[i], start = picked[start:start + rows[i].shape[0]], start + rows[i].shape[0]
+    return out
+
+
+def _below_or_tied(key: jax.Array, kth: jax.Array, k: jax.Array) -> jax.Array:
+    """Given each row's k-th smallest key, its k smallest entries: every one below it, then the ties in
+    index order (a stable argsort's order)."""
     below = key < kth
     ties = key == kth
-    tie_rank = jnp.cumsum(ties) - 1
-    return (k > 0) & (below | (ties & (tie_rank < k - jnp.sum(below))))
+    tie_rank = jnp.cumsum(ties, axis=-1) - 1
+    return (k > 0) & (below | (ties & (tie_rank < k - jnp.sum(below, axis=-1, keepdims=True))))
 
 
 # --- drop / grow --------------------------------------------------------------------------------------
+
+def _rows(x: jax.Array) -> jax.Array:
+    """A kernel-shaped array (*lead, n_in, n_out) as one row per layer: (prod(lead), n_in * n_out)."""
+    return x.reshape((math.prod(x.shape[:-2]), -1))
+
+
+def _drop_grow_scores(key: jax.Array, kernel: jax.Array, mask: jax.Array, fraction: jax.Array):
+    """One kernel's (drop scores, grow scores, N) per layer row: |w| of the active (inf elsewhere),
+    uniform draws at the inactive (inf elsewhere), N = min(round(fraction * active), inactive)."""
+    m = _rows(mask)
+    keys = jax.random.split(key, m.shape[0])
+    active = m.sum(-1)
+    n = jnp.minimum(jnp.round(fraction * active).astype(active.dtype), m.shape[1] - active)
+    drop = jnp.where(m, jnp.abs(_rows(kernel)), jnp.inf)
+    grow = jnp.where(m, jnp.inf, jax.vmap(lambda k: jax.random.uniform(k, (m.shape[1],)))(keys))
+    return drop, grow, n
+
+
+def _drop_grow_all(keys: list[jax.Array], kernels: list[jax.Array], masks: list[jax.Array], fraction: jax.Array):
+    """`drop_grow_layer` of every (key, kernel, mask), with one `smallest_k_rows` for all of them."""
+    scored = [_drop_grow_scores(k, w, m, fraction) for k, w, m in zip(keys, kernels, masks)]
+    picks = smallest_k_rows([s[0] for s in scored] + [s[1] for s in scored], [s[2] for s in scored] * 2)
+    out = []
+    for kernel, mask, drop_pick, grow_pick in zip(kernels, masks, picks, picks[len(scored):]):
+        m = _rows(mask)
+        dropped, grown = m & drop_pick, ~m & grow_pick
+        new_mask = (m & ~dropped) | grown
+        new_w = jnp.where(new_mask & ~grown, _rows(kernel), 0.0)
+        out.append(tuple(x.reshape(kernel.shape) for x in (new_w, new_mask, dropped | grown)))
+    return out
+
 
 def drop_grow_layer(key: jax.Array, kernel: jax.Array, mask: jax.Array, fraction: jax.Array):
     """Drop the N lowest-|w| active connections, grow N at random among inactive positions (not the
     ones just dropped), with N = min(round(fraction * active), inactive). New weights are 0.
 
     Shapes: kernel, mask (*lead, n_in, n_out). Returns (kernel, mask, changed)."""
-    lead_size = math.prod(kernel.shape[:-2])
-    keys = jax.random.split(key, lead_size)
+    return _drop_grow_all([key], [kernel], [mask], fraction)[0]
 
-    def one(k, w, m):
-        active = m.sum()
-        n = jnp.minimum(jnp.round(fraction * active).astype(active.dtype), m.size - active)
-        dropped = m & smallest_k(jnp.where(m, jnp.abs(w), jnp.inf), n)
-        grown = ~m & smallest_k(jnp.where(m, jnp.inf, jax.random.uniform(k, w.shape)), n)
-        new_mask = (m & ~dropped) | grown
-        return jnp.where(new_mask & ~grown, w, 0.0), new_mask, dropped | grown
 
-    lead = kernel.shape[:-2]
-    flat_k = keys.reshape((lead_size,) + keys.shape[1:])
-    flat = [a.reshape((lead_size, -1)) for a in (kernel, mask)]
-    outs = jax.vmap(one)(flat_k, *flat)
-    return tuple(o.reshape(lead + kernel.shape[-2:]) for o in outs)
+def drop_grow_many(keys: list[jax.Array], params: list[Tree], masks: list[Tree], fraction: jax.Array
+                   ) -> list[tuple[Tree, Tree, Tree]]:
+    """`drop_grow` of several networks (one key each) with one select for all their layers."""
+    flat = [(_flat(p), _flat(m)) for p, m in zip(params, masks)]
+    paths = [sorted(fm) for _, fm in flat]
+    layer_keys = [list(jax.random.split(key, len(ps))) for key, ps in zip(keys, paths)]
+    done = iter(_drop_grow_all(sum(layer_keys, []), [fp[p] for (fp, _), ps in zip(flat, paths) for p in ps],
+                               [fm[p] for (_, fm), ps in zip(flat, paths) for p in ps], fraction))
+    out = []
+    for (fp, _), ps in zip(flat, paths):
+        new_p, new_m, changed = dict(fp), {}, {}
+        for path in ps:
+            new_p[path], new_m[path], changed[path] = next(done)
+        out.append((_unflat(new_p), _unflat(new_m), _unflat(changed)))
+    return out
 
 
 def drop_grow(key: jax.Array, params: Tree, masks: Tree, fraction: jax.Array) -> tuple[Tree, Tree, Tree]:
     """Drop/grow every masked kernel. Returns (params, masks, changed) where `changed` is masks-shaped."""
-    fp, fm = _flat(params), _flat(masks)
-    keys = jax.random.split(key, len(fm))
-    new_p, new_m, changed = dict(fp), {}, {}
-    for k_, path in zip(keys, sorted(fm)):
-        new_p[path], new_m[path], changed[path] = drop_grow_layer(k_, fp[path], fm[path], fraction)
-    return _unflat(new_p), _unflat(new_m), _unflat(changed)
+    return drop_grow_many([key], [params], [masks], fraction)[0]
 
 
 def drop_fraction_at(fraction: float, schedule: str, step: jax.Array, total: int) -> jax.Array:
@@ -151,15 +204,8 @@ def drop_fraction_at(fraction: float, schedule: str, step: jax.Array, total: int
 
 def prune_layer(kernel: jax.Array, k: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Keep the k largest-|w| entries of each layer (ties: lower index). k: int of shape kernel.shape[:-2]."""
-    k = jnp.broadcast_to(jnp.asarray(k), kernel.shape[:-2]).reshape(-1)
-
-    def one(w, kk):
-        keep = smallest_k(-jnp.abs(w), kk)
-        return jnp.where(keep, w, 0.0), keep
-
-    flat = kernel.reshape((k.size, -1))
-    w, keep = jax.vmap(one)(flat, k)
-    return w.reshape(kernel.shape), keep.reshape(kernel.shape)
+    params, masks = prune({"w": kernel}, {"w": jnp.ones(kernel.shape, bool)}, {"w": k})
+    return params["w"], masks["w"]
 
 
 def prune(params: Tree, masks: Tree, budgets: Tree, mode: str = "layer") -> tuple[Tree, Tree]:
@@ -167,25 +213,36 @@ def prune(params: Tree, masks: Tree, budgets: Tree, mode: str = "layer") -> tupl
 
     `budgets` is masks-shaped with int leaves of shape kernel.shape[:-2] (per layer). `mode="global"`
     ranks all masked kernels together against the total budget. Returns (params, masks)."""
-    fp, fm, fb = _flat(params), _flat(masks), _flat(budgets)
-    paths = sorted(fm)
-    new_p, new_m = dict(fp), {}
-    if mode == "layer":
-        for path in paths:
-            new_p[path], new_m[path] = prune_layer(fp[path], fb[path])
-    elif mode == "global":
-        sizes = [fp[p].size for p in paths]
-        flat = jnp.concatenate([fp[p].reshape(-1) for p in paths])
-        total = sum(jnp.sum(fb[p]) for p in paths)
-        keep = smallest_k(-jnp.abs(flat), total)
-        offset = 0
-        for path, size in zip(paths, sizes):
-            kp = keep[offset : offset + size].reshape(fp[path].shape)
-            new_p[path], new_m[path] = jnp.where(kp, fp[path], 0.0), kp
-            offset += size
-    else:
+    return prune_many([(params, masks, budgets)], mode)[0]
+
+
+def prune_many(nets: list[tuple[Tree, Tree, Tree]], mode: str = "layer") -> list[tuple[Tree, Tree]]:
+    """`prune` of several (params, masks, budgets) networks with one select for all of them: a row per
+    layer (`mode="layer"`) or per network (`"global"`, its kernels concatenated)."""
+    if mode not in ("layer", "global"):
         raise ValueError(f"prune mode: got {mode!r}; allowed: layer, global")
-    return _unflat(new_p), _unflat(new_m)
+    flat = [(_flat(p), sorted(_flat(m)), _flat(b)) for p, m, b in nets]
+    rows, ks = [], []
+    for fp, paths, fb in flat:
+        if mode == "layer":
+            rows += [-jnp.abs(_rows(fp[p])) for p in paths]
+            ks += [jnp.broadcast_to(jnp.asarray(fb[p]), fp[p].shape[:-2]).reshape(-1) for p in paths]
+        else:
+            rows.append(-jnp.abs(jnp.concatenate([fp[p].reshape(-1) for p in paths]))[None])
+            ks.append(jnp.reshape(sum(jnp.sum(fb[p]) for p in paths), (1,)))
+    keeps = iter(smallest_k_rows(rows, ks))
+    out = []
+    for fp, paths, _ in flat:
+        if mode == "layer":
+            kept = {p: next(keeps).reshape(fp[p].shape) for p in paths}
+        else:
+            row, offset, kept = next(keeps)[0], 0, {}
+            for p in paths:
+                kept[p] = row[offset:offset + fp[p].size].reshape(fp[p].shape)
+                offset += fp[p].size
+        new_p = {**fp, **{p: jnp.where(kept[p], fp[p], 0.0) for p in paths}}
+        out.append((_unflat(new_p), _unflat(kept)))
+    return out
 
 
 # --- reports -----------------------------------------------------------------------------------------

@@ -18,12 +18,10 @@ def budgets_from(masks_stacked) -> dict:
 
 
 def prune_payload(payload: dict, budget_source: dict, mode: str) -> dict:
-    out = dict(payload)
-    for name, entry in payload.items():
-        if is_network(entry) and name in budget_source:
-            params, masks = sparse.prune(entry["params"], entry["masks"], budget_source[name], mode)
-            out[name] = {"params": params, "masks": masks}
-    return out
+    """Every network of `payload` with a budget pruned to it, all of them in one select."""
+    names = [n for n, e in payload.items() if is_network(e) and n in budget_source]
+    pruned = sparse.prune_many([(payload[n]["params"], payload[n]["masks"], budget_source[n]) for n in names], mode)
+    return {**payload, **{n: {"params": p, "masks": m} for n, (p, m) in zip(names, pruned)}}
 
 
 def with_sparse_training(strategy: Strategy, prune_mode: str = "layer") -> Strategy:
