@@ -1,5 +1,6 @@
 """Small configurations, an independent NumPy forward pass for hand-checking the networks, and readers of
 compiled HLO text for the tests that count buffer copies."""
+import dataclasses
 import math
 import re
 
@@ -13,11 +14,26 @@ from fdrl_jax.round import make_federation
 from fdrl_jax.strategies import make_strategy
 
 
+# The smallest run of the CLI and runner tests, as config fields and as `fdrl run` flags: tests that only
+# need some run share this one, whose programs the session's compilation cache then holds after the first.
+TINY = dict(method="QAvg", rounds=4, local_steps=5, chunk_rounds=1, seeds=2, clients=2,
+            td3=TD3Config(hidden=8, batch_size=4, warmup_steps=3))
+TINY_ARGV = ["--method", "QAvg", "--rounds", "4", "--local-steps", "5", "--chunk-rounds", "1", "--seeds", "2",
+             "--clients", "2", "--td3.hidden", "8", "--td3.batch-size", "4", "--td3.warmup-steps", "3"]
+
+
 def small_config(**changes) -> Config:
     td3 = changes.pop("td3", TD3Config(hidden=16, batch_size=8, warmup_steps=10))
     sparse_cfg = changes.pop("sparse", SparseConfig(sparsity=0.5, topology_interval=5))
     base = Config(task="pendulum", clients=3, rounds=4, local_steps=10, chunk_rounds=2, td3=td3, sparse=sparse_cfg)
     return validate(base.replace(**changes))
+
+
+def short_episodes(monkeypatch, task: str, steps: int = 50) -> None:
+    """Registers `task` with episodes cut at `steps` for one test. Evaluation steps whole episodes: 1000
+    MuJoCo or 2000 host steps per client check nothing in a test of a run's plumbing that 50 do not (the
+    time limit has its own tests in test_envs.py and test_evaluation.py)."""
+    monkeypatch.setitem(envs.TASKS, task, dataclasses.replace(envs.TASKS[task], max_episode_steps=steps))
 
 
 def make_env(config: Config) -> envs.DynamicEnv:

@@ -1,5 +1,7 @@
 """Run by tests/test_sharding.py in a fresh interpreter with 8 fake CPU devices (XLA_FLAGS is read at
-import): one chunk of rounds of each method, unsharded and sharded over 1, 2, 4, 8 devices."""
+import): one chunk of rounds of each method, unsharded and sharded over each device count asked for.
+
+    python tests/sharded_check.py 1,2,8 Ours+QAvg FRD"""
 import json
 import sys
 
@@ -31,12 +33,13 @@ def metrics_of(config, devices):
 
 
 out = {}
-for method in sys.argv[1:]:
+device_counts = [int(n) for n in sys.argv[1].split(",")]
+for method in sys.argv[2:]:
     config = validate(Config(task="pendulum", method=method, clients=8, rounds=2, local_steps=12, chunk_rounds=2,
                              td3=TD3Config(hidden=16, batch_size=8, warmup_steps=4),
                              sparse=SparseConfig(topology_interval=4)))
     reference, _, _ = metrics_of(config, None)
-    for devices in (1, 2, 4, 8):
+    for devices in device_counts:
         metrics, hlo, share = metrics_of(config, devices)
         # differences relative to each metric's scale (not elementwise: aux_l2 = tanh(J2 - J1) is a
         # difference of near-equal numbers, whose own relative error is large at float32 rounding)

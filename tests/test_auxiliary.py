@@ -34,14 +34,18 @@ def test_meta_gradient_matches_central_finite_differences_float64(l1):
         agent = jax.tree.map(lambda x: x.astype(jnp.float64) if jnp.issubdtype(x.dtype, jnp.floating) else x, agent)
         batch = jax.tree.map(lambda x: x.astype(jnp.float64), batch)
         aux_batch = jax.tree.map(lambda x: x.astype(jnp.float64), aux_batch)
-        j1 = actor_loss(td3, agent.actor.params, agent.actor.masks, agent.critic.variables, aux_batch.obs)
-        y = td_target(td3, agent, aux_batch, jax.random.key(4))
         flat, unravel = ravel_pytree(agent.aux.params)
-        f = jax.jit(lambda v: aux_loss(td3, unravel(v), agent, batch, aux_batch, j1, y)[0])
-        grad = jax.grad(f)(flat)
-        eps = 1e-6
-        basis = jnp.eye(flat.size, dtype=jnp.float64)
-        fd = jax.vmap(lambda e: (f(flat + eps * e) - f(flat - eps * e)) / (2 * eps))(basis)
+
+        @jax.jit  # one program for the gradient and all the differences
+        def grad_and_fd(agent, v):
+            j1 = actor_loss(td3, agent.actor.params, agent.actor.masks, agent.critic.variables, aux_batch.obs)
+            y = td_target(td3, agent, aux_batch, jax.random.key(4))
+            f = lambda v: aux_loss(td3, unravel(v), agent, batch, aux_batch, j1, y)[0]
+            eps = 1e-6
+            basis = jnp.eye(v.size, dtype=jnp.float64)
+            return jax.grad(f)(v), jax.vmap(lambda e: (f(v + eps * e) - f(v - eps * e)) / (2 * eps))(basis)
+
+        grad, fd = grad_and_fd(agent, flat)
         # only active (masked-in) aux weights and all biases can have a gradient
         assert float(jnp.linalg.norm(grad)) > 0
         rel = float(jnp.linalg.norm(grad - fd) / jnp.linalg.norm(fd))
@@ -54,8 +58,8 @@ def test_meta_gradient_matches_central_finite_differences_float64(l1):
 
 def test_aux_update_actor_keeps_theta_bar_and_aux_model_moves():
     td3, agent, batch, aux_batch = _setup()
-    expected_actor = aux_actor_step(td3, agent.aux.variables, agent.actor.variables, batch)
-    new, info = update_aux(td3, agent, batch, aux_batch, jax.random.key(7))
+    expected_actor = jax.jit(lambda a: aux_actor_step(td3, a.aux.variables, a.actor.variables, batch))(agent)
+    new, info = jax.jit(lambda a: update_aux(td3, a, batch, aux_batch, jax.random.key(7)))(agent)
     for a, b in zip(jax.tree.leaves(new.actor.params), jax.tree.leaves(expected_actor)):
         np.testing.assert_array_equal(a, b)
     moved = [float(jnp.abs(a - b).max()) for a, b in zip(jax.tree.leaves(new.aux.params), jax.tree.leaves(agent.aux.params))]

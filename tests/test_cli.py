@@ -9,6 +9,7 @@ import pytest
 
 from experiments.cli import main
 from fdrl_jax.config import Config, ConfigError, parse_method, validate
+from tests.helpers import TINY_ARGV
 
 
 @pytest.mark.parametrize(
@@ -106,8 +107,7 @@ def test_a_write_that_fails_mid_run_ends_in_one_line(tmp_path, monkeypatch, caps
         raise OSError(28, "No space left on device", str(self.path / name))
 
     monkeypatch.setattr(store.RunFolder, "write_json", full)
-    argv = ["run", "--out", str(tmp_path), "--name", "r", "--rounds", "1", "--local-steps", "4", "--clients", "2",
-            "--td3.hidden", "8", "--td3.batch-size", "4", "--td3.warmup-steps", "2", "--no-progress"]
+    argv = ["run", "--out", str(tmp_path), "--name", "r", *TINY_ARGV, "--no-progress"]
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert err == f"fdrl run: error: {tmp_path / 'r' / 'config.json'}: No space left on device\n", err
@@ -193,8 +193,7 @@ def test_small_run_writes_config_metrics_and_summary(tmp_path):
     finals = [sum(r["eval_return"] for r in rows if r["seed"] == s) / 3 for s in (0, 1)]
     assert summary["final_return_seeds"] == pytest.approx(finals)
     # a second run with the same name never overwrites the first (a cheaper one: only the folder matters)
-    assert main(argv[:5] + ["--method", "QAvg", "--rounds", "1", "--local-steps", "12", "--clients", "1",
-                            "--td3.hidden", "8", "--td3.batch-size", "4", "--td3.warmup-steps", "4", "--no-progress"]) == 0
+    assert main(argv[:5] + TINY_ARGV + ["--no-progress"]) == 0
     assert (tmp_path / "r-1" / "summary.json").exists()
     assert json.loads((run / "summary.json").read_text()) == summary
 

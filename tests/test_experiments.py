@@ -12,10 +12,7 @@ from experiments.grid import load_grid
 from experiments.presets import table_cells
 from experiments.runner import Cell, Interrupted, RunError, run_cells, run_group
 from fdrl_jax.config import ConfigError, TD3Config
-from tests.helpers import small_config
-
-TINY = dict(method="QAvg", rounds=4, local_steps=5, chunk_rounds=1, seeds=2, clients=2,
-            td3=TD3Config(hidden=8, batch_size=4, warmup_steps=3))
+from tests.helpers import TINY, small_config
 
 
 def _rows(folder):
@@ -211,13 +208,13 @@ def test_grid_batches_noise_levels_skips_finished_cells_and_reports(tmp_path, ca
     grid = tmp_path / "g.toml"
     grid.write_text(textwrap.dedent("""
         name = "g"
-        [base]
+        [base]  # TINY's run: its programs are the session's from other tests
         task = "pendulum"
         clients = 2
         seeds = 2
-        rounds = 3
+        rounds = 4
         local_steps = 5
-        chunk_rounds = 3
+        chunk_rounds = 1
         [base.td3]
         hidden = 8
         batch_size = 4
@@ -233,8 +230,8 @@ def test_grid_batches_noise_levels_skips_finished_cells_and_reports(tmp_path, ca
     assert main(["grid", str(grid), "--out", str(out), "--no-progress", "--report"]) == 0
     meta = json.loads((out / cells[1].name / "config.json").read_text())
     assert meta["batched_with"] == [cells[0].name, cells[1].name]  # two noise levels, one compiled program
-    run_group([Cell("alone", cells[1].config)], tmp_path / "alone", progress=False)
-    assert _rows(out / cells[1].name) == _rows(tmp_path / "alone" / "alone")  # batched = alone, bit for bit
+    run_group([Cell("alone", cells[0].config)], tmp_path / "alone", progress=False)
+    assert _rows(out / cells[0].name) == _rows(tmp_path / "alone" / "alone")  # batched = alone, bit for bit
     report = (out / "report.md").read_text()
     assert "| QAvg (env.obs_noise=1.0) |" in report and "| ST+QAvg (env.obs_noise=0.0) |" in report
     assert len((out / "report.csv").read_text().splitlines()) == 5
@@ -256,12 +253,12 @@ def test_grid_batches_noise_levels_skips_finished_cells_and_reports(tmp_path, ca
 def test_bench_counts_updates_and_bytes_per_client(capsys):
     from experiments.bench import bench_updates
 
-    config = small_config(method="Ours+QAvg", td3=TD3Config(hidden=8, batch_size=4, warmup_steps=3))
+    config = small_config(method="QAvg", td3=TD3Config(hidden=8, batch_size=4, warmup_steps=3))
     row = bench_updates(config, clients=3, seeds=2, steps=6, repeats=2)
     assert row["finite"] and row["client_updates_per_s"] == pytest.approx(3 * 2 * 6 / row["median_s"])
     # buffer: capacity = steps (one round) x (obs 3 + act 1 + reward + next obs 3 + terminated) float32
     assert row["bytes_per_client"]["buffer"] == 6 * (3 + 1 + 1 + 3 + 1) * 4
-    assert row["label"] == "Ours+QAvg" and row["bytes_per_client"]["optimizer"] > row["bytes_per_client"]["params"] / 2
+    assert row["label"] == "QAvg" and row["bytes_per_client"]["optimizer"] > row["bytes_per_client"]["params"] / 2
     assert main(["bench", "--method", "nope"]) == 2
     assert "method: unknown method 'nope'" in capsys.readouterr().err
 
@@ -280,16 +277,21 @@ def test_bench_envs_writes_one_row_per_task_and_batch(tmp_path):
 
 
 def test_bench_reports_a_client_count_too_large_for_the_device_and_skips_larger_ones(tmp_path, capsys, monkeypatch):
+    from experiments import bench
+
     limits = iter([None, 1])  # K = 2 fits (no limit known); K = 20 meets a 1-byte device
     monkeypatch.setattr(memory, "device_memory_limit", lambda: next(limits))
+    # the FLOP model (test_flop_model_...) compiles every piece of the update; here it is a stand-in
+    monkeypatch.setattr(bench, "update_cost", lambda config, env: {"flops": 2.0e6, "bytes": 3.0e5})
     out = tmp_path / "bench.json"
-    assert main(["bench", "--clients", "2,20,40", "--steps", "2", "--repeats", "1", "--hidden", "8",
-                 "--batch-size", "4", "--out", str(out)]) == 0
+    assert main(["bench", "--method", "QAvg", "--clients", "2,20,40", "--steps", "2", "--repeats", "1", "--hidden",
+                 "8", "--batch-size", "4", "--out", str(out)]) == 0
     text = capsys.readouterr().out
     assert "K=20    seeds=1   does not fit the device: needs " in text and "GB of device memory, 0.0 GB allowed" in text
     rows = json.loads(out.read_text())
     assert [(r["clients"], r.get("fits", True)) for r in rows] == [(2, True), (20, False)]  # 40 not tried
     assert rows[0]["client_updates_per_s"] > 0
+    assert (rows[0]["flops_per_update"], rows[0]["bytes_per_update"]) == (2.0e6, 3.0e5)  # the model joined its row
 
 
 def test_ctrl_c_in_bench_keeps_the_rows_measured_and_exits_130(tmp_path, capsys, monkeypatch):
@@ -300,8 +302,8 @@ def test_ctrl_c_in_bench_keeps_the_rows_measured_and_exits_130(tmp_path, capsys,
 
     monkeypatch.setattr(bench, "update_cost", ctrl_c)
     out = tmp_path / "bench.json"
-    assert main(["bench", "--clients", "2,3", "--steps", "2", "--repeats", "1", "--hidden", "8", "--batch-size", "4",
-                 "--out", str(out)]) == 130
+    assert main(["bench", "--method", "QAvg", "--clients", "2,3", "--steps", "2", "--repeats", "1", "--hidden", "8",
+                 "--batch-size", "4", "--out", str(out)]) == 130
     assert capsys.readouterr().err == f"fdrl bench: interrupted; the rows measured before it are in {out}\n"
     assert [r["clients"] for r in json.loads(out.read_text())] == [2]
     assert [p.name for p in tmp_path.iterdir()] == ["bench.json"]  # no temporary file left beside it
@@ -342,11 +344,14 @@ def test_profile_times_every_piece_of_the_model_and_each_piece_does_its_work():
     for name in ("critic", "actor", "aux", "targets"):  # a piece that returned its carry unchanged would time nothing
         step, carry, _ = pieces[name]
         net = {"critic": "critic", "actor": "actor", "aux": "aux", "targets": "actor_target"}[name]
-        before, after = (carry, step(carry)) if name == "targets" else (carry[0], step(carry)[0])
+        before, after = (carry, jax.jit(step)(carry)) if name == "targets" else (carry[0], jax.jit(step)(carry)[0])
         assert changed(getattr(before, net), getattr(after, net)), name
-    prof = profile_pieces(config, env, clients=2, iters=2, repeats=1)
+    # the FLOP and byte model is test_flop_model_...'s; here each piece's counts are 1 FLOP and 1 byte
+    cost = {"pieces": {name: {"flops": 1.0, "bytes": 1.0, "kernel_bytes": 1.0} for name in pieces}}
+    prof = profile_pieces(config, env, clients=2, iters=2, repeats=1, cost=cost)
     rows = prof["pieces"]
     assert set(rows) == set(pieces) and all(r["s_per_call"] > 0 for r in rows.values())
+    assert all(r["TFLOP_s"] == pytest.approx(2 / r["s_per_call"] / 1e12) for r in rows.values())  # 2 clients
     assert rows["actor"]["weighted_s"] == pytest.approx(0.5 * rows["actor"]["s_per_call"])
     assert prof["sum_s_per_step"] == pytest.approx(sum(r["weighted_s"] for r in rows.values()))
     assert profile_table(prof, 2 * prof["sum_s_per_step"]).row_count == len(rows) + 2
@@ -392,7 +397,10 @@ def test_compile_only_compiles_each_group_once_and_writes_nothing(tmp_path, monk
     assert all(r["compile_s"] > 0 and r["device_bytes"] > 0 for r in rows)
     monkeypatch.chdir(tmp_path)
     (tmp_path / "runs").write_text("not a folder")  # the default --out: no matter, as nothing is written
-    assert main(["run", "--compile-only", "--rounds", "2", "--clients", "2"]) == 0
+    # cell c's configuration: its program comes from the session's compilation cache
+    assert main(["run", "--compile-only", "--method", "QAvg", "--clients", "3", "--rounds", "4", "--local-steps",
+                 "10", "--chunk-rounds", "2", "--td3.hidden", "8", "--td3.batch-size", "4",
+                 "--td3.warmup-steps", "3"]) == 0
     assert "compile" in capsys.readouterr().out
     assert [p.name for p in tmp_path.iterdir()] == ["runs"] and (tmp_path / "runs").read_text() == "not a folder"
 

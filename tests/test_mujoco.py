@@ -20,16 +20,24 @@ from experiments.cli import main
 from fdrl_jax.config import TD3Config
 from fdrl_jax.round import make_federation
 from fdrl_jax.strategies import make_strategy
-from tests.helpers import small_config
+from tests.helpers import short_episodes, small_config
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def test_declared_sizes_match_brax():
+def test_declared_sizes_match_brax_and_each_task_steps_as_declared():
+    """Every task's reset and (noisy, per-client-physics) step traced: shapes only, nothing compiled.
+    One task runs end to end below; the other four run in the slow tier."""
     for name, (_, obs_dim, act_dim) in SPECS.items():
         env = brax_env(name)
         state = jax.eval_shape(env.reset, jax.random.key(0))
         assert (state.obs.shape, env.action_size) == ((obs_dim,), act_dim), name
+        assert envs.TASKS[name].max_episode_steps == 1000, name  # the horizon of the paper and of Brax
+        dyn = DynamicEnv(envs.TASKS[name], obs_noise=1.0, varied=("mass",))
+        centre = dyn.sample_centre(jax.random.key(1))
+        first = jax.eval_shape(dyn.reset, jax.random.key(2), centre)
+        _, res = jax.eval_shape(dyn.step, jax.random.key(3), first, jnp.zeros(act_dim), centre)
+        assert (res.next_obs.shape, res.reward.shape, res.terminated.dtype) == ((obs_dim,), (), jnp.bool_), name
 
 
 def test_loading_a_task_leaves_the_output_and_working_directory_clean(tmp_path):
@@ -54,10 +62,12 @@ def test_per_client_physics_changes_dynamics_without_a_retrace():
     @jax.jit
     @chex.assert_max_traces(n=1)
     def step(keys, centres, actions):
-        state = jax.vmap(env.reset)(keys, centres)
-        for _ in range(3):
+        def body(state, _):
             state, res = jax.vmap(env.step)(keys, state, actions, centres)
-        return res.next_obs, state.params
+            return state, res.next_obs
+
+        state, next_obs = jax.lax.scan(body, jax.vmap(env.reset)(keys, centres), length=3)
+        return next_obs[-1], state.params
 
     keys = jnp.stack([jax.random.key(0)] * 3)  # the same initial state for every client
     actions = jnp.tile(jnp.linspace(-1, 1, 6), (3, 1))
@@ -71,8 +81,12 @@ def test_per_client_physics_changes_dynamics_without_a_retrace():
     assert np.max(np.abs(obs2[0] - obs[0])) > 1e-3
 
 
-@pytest.mark.parametrize("task", sorted(SPECS))
-def test_short_run_of_each_mujoco_task(tmp_path, task):
+# MJX compiles for 30-60 s per task on 2 cores: hopper (which the other MJX tests use too) runs in the fast
+# tier, the other four in the slow one; every task's step is traced in the fast tier above
+@pytest.mark.parametrize("task", [t if t == "hopper" else pytest.param(t, marks=pytest.mark.slow)
+                                  for t in sorted(SPECS)])
+def test_short_run_of_each_mujoco_task(tmp_path, task, monkeypatch):
+    short_episodes(monkeypatch, task)  # each task's own 1000 steps: test_declared_sizes_...
     argv = ["run", "--task", task, "--method", "QAvg", "--clients", "2", "--rounds", "1", "--local-steps", "6",
             "--td3.hidden", "16", "--td3.batch-size", "4", "--td3.warmup-steps", "3", "--env.obs-noise", "1",
             "--env.physics", "mass", "--no-progress", "--out", str(tmp_path), "--name", "r"]
@@ -82,19 +96,22 @@ def test_short_run_of_each_mujoco_task(tmp_path, task):
     assert np.isfinite(summary["final_return_mean"]) and meta["config"]["env"]["obs_noise"] == 1.0
 
 
-def test_fast_solver_is_brax_ant_setting_and_changes_halfcheetah_a_little():
+def test_fast_solver_is_brax_ant_setting():
     fast, exact = brax_env("halfcheetah", "mjx", "fast"), brax_env("halfcheetah")
     assert (int(fast.sys.opt.iterations), int(fast.sys.opt.ls_iterations)) == (1, 4)
     assert int(exact.sys.opt.iterations) == 4  # the MJCF's own setting is left alone by default
     assert envs.make_task("halfcheetah", solver="fast").name == "halfcheetah-fast"
 
+
+@pytest.mark.slow  # two more MJX programs (halfcheetah under each solver): 20-30 s of compiling on 2 cores
+def test_fast_solver_changes_halfcheetah_a_little():
+    fast, exact = brax_env("halfcheetah", "mjx", "fast"), brax_env("halfcheetah")
+
     @jax.jit
     def rollout(key):
         def run(env):
-            state = env.reset(key)
-            for i in range(5):
-                state = env.step(state, jnp.sin(jnp.arange(6.0) + i))
-            return state.obs
+            step = lambda state, i: (env.step(state, jnp.sin(jnp.arange(6.0) + i)), None)
+            return jax.lax.scan(step, env.reset(key), jnp.arange(5.0))[0].obs
         return run(fast), run(exact)
 
     a, b = rollout(jax.random.key(0))
@@ -104,17 +121,21 @@ def test_fast_solver_is_brax_ant_setting_and_changes_halfcheetah_a_little():
     assert np.max(np.abs(a[8:] - b[8:])) > 0.1
 
 
-def test_clients_stepping_together_reset_only_on_steps_where_one_is_done():
+# The conditional is DynamicEnv's, for any task with a costly reset: CartPole (whose random-action episodes
+# end every 20 steps or so) marked as one checks it in seconds, hopper's MJX reset in the slow tier.
+@pytest.mark.parametrize("name,varied", [pytest.param("cartpole", ("length",), id="cartpole"),
+                                         pytest.param("hopper", ("mass",), marks=pytest.mark.slow, id="hopper")])
+def test_clients_stepping_together_reset_only_on_steps_where_one_is_done(name, varied):
     """With `reset_axis`, the MJX reset runs under one conditional for the vmapped clients: only on steps
     where some client's episode ended, with the same values as the per-client reset on every step."""
     calls = []
 
     def counted_reset(key, params):
         jax.debug.callback(lambda: calls.append(1))  # once per executed (batched) reset
-        return hopper.reset(key, params)
+        return task.reset(key, params)
 
-    hopper = envs.TASKS["hopper"]
-    env = DynamicEnv(dataclasses.replace(hopper, reset=counted_reset), spread=0.3, varied=("mass",))
+    task = envs.TASKS[name]
+    env = DynamicEnv(dataclasses.replace(task, reset=counted_reset, costly_reset=True), spread=0.3, varied=varied)
     n, steps = 3, 40
 
     def rollout(axis):

@@ -67,11 +67,18 @@ def _run(config, rounds_per_chunk=2, seeds=1, flat=False):
     return state, metrics, traces
 
 
-def test_round_compiles_once_over_chunks_and_st_budgets_stay_exact():
-    # 5 rounds in chunks of 2: the last chunk is partial and must reuse the same program
+@pytest.fixture(scope="module")
+def st_runs():
+    """Ours+QAvg with drop/grow every 3 updates, 2 runs x 3 clients, 5 rounds in chunks of 2 (the last one
+    partial), the round vmapped over runs: (config, final state, metrics, traces), read by several tests."""
     config = small_config(rounds=5, local_steps=10, seeds=2,
                           sparse=SparseConfig(sparsity=0.5, topology_interval=3, drop_fraction=0.3))
-    state, metrics, traces = _run(config, 2, seeds=2)
+    return (config, *_run(config, 2, seeds=2))
+
+
+def test_round_compiles_once_over_chunks_and_st_budgets_stay_exact(st_runs):
+    # 5 rounds in chunks of 2: the last chunk is partial and must reuse the same program
+    config, state, metrics, traces = st_runs
     assert traces["chunk"] == 1
     assert metrics["eval_return"].shape == (2, 5, 3)
     assert np.all(np.isfinite(metrics["eval_return"]))
@@ -111,21 +118,19 @@ def test_dense_baseline_has_full_masks_and_no_aux():
     assert "aux_l2" in metrics and float(metrics["aux_l2_n"].sum()) == 0.0
 
 
-def test_seeds_batched_equal_separate_runs():
-    config = small_config(rounds=2)
-    _, batched, _ = _run(config, seeds=2)
-    _, single, _ = _run(config, seeds=1)
+def test_seeds_batched_equal_separate_runs(st_runs):
+    config, _, batched, _ = st_runs
+    _, single, _ = _run(config, 2, seeds=1)
     np.testing.assert_allclose(batched["eval_return"][0], single["eval_return"][0], rtol=2e-4, atol=1e-3)
 
 
-def test_runs_round_on_one_flat_axis_equals_the_round_vmapped_over_runs():
-    # ST with drop/grow and AM, 2 runs x 3 clients, 3 rounds in chunks of 2 (the last one partial)
-    config = small_config(rounds=3, seeds=2, sparse=SparseConfig(sparsity=0.5, topology_interval=3, drop_fraction=0.3))
-    nested_state, nested, _ = _run(config, 2, seeds=2)
+def test_runs_round_on_one_flat_axis_equals_the_round_vmapped_over_runs(st_runs):
+    # ST with drop/grow and AM, 2 runs x 3 clients, 5 rounds in chunks of 2 (the last one partial)
+    config, nested_state, nested, _ = st_runs
     flat_state, flat, traces = _run(config, 2, seeds=2, flat=True)
     assert traces["chunk"] == 1 and set(flat) == set(nested)
     for name in nested:
-        assert flat[name].shape == nested[name].shape == (2, 3, 3), name
+        assert flat[name].shape == nested[name].shape == (2, 5, 3), name
         np.testing.assert_allclose(flat[name], nested[name], rtol=1e-5, atol=1e-6, err_msg=name)
     compared = lambda s: jax.tree.leaves((s.clients.agent.actor.masks, s.clients.agent.aux.masks, s.server))
     for x, y in zip(compared(flat_state), compared(nested_state)):

@@ -4,7 +4,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from flax import traverse_util
 
+from fdrl_jax import sparse
 from fdrl_jax.communication import payload_bytes
 from fdrl_jax.config import SparseConfig, TD3Config
 from fdrl_jax.networks import Features, SparseMLP
@@ -27,8 +29,9 @@ def test_pseudo_features_have_the_sample_mean_and_covariance_and_are_clipped():
 
 @pytest.fixture(scope="module")
 def sccd_round():
-    """One SCCD round (ST on) run on 3 clients; the state after it and the pieces to take it apart."""
-    config = small_config(method="ST+SCCD", rounds=4, local_steps=12,
+    """One Ours+SCCD round (ST and AM on) run on 3 clients; the state after it and the pieces to take it
+    apart. (test_strategies runs the other SCCD variants for two rounds, in the slow tier.)"""
+    config = small_config(method="Ours+SCCD", rounds=4, local_steps=12,
                           td3=TD3Config(hidden=8, batch_size=16, warmup_steps=4), sparse=SparseConfig(sparsity=0.5))
     env = make_env(config)
     strategy = make_strategy(config, env)
@@ -36,6 +39,15 @@ def sccd_round():
     state = jax.jit(fed.init)(jax.random.key(0))
     state, _ = jax.jit(fed.round)(state, 0)
     return config, env, strategy, state
+
+
+def test_every_clients_layer_budgets_are_exact_after_the_round(sccd_round):
+    config, _, _, state = sccd_round
+    xi = sparse.er_xi(config.sparse.sparsity, config.td3.hidden)
+    for name in ("actor", "critic", "aux"):
+        for path, m in traverse_util.flatten_dict(getattr(state.clients.agent, name).masks).items():
+            counts = np.asarray(jnp.sum(m, axis=(-2, -1)))  # (clients[, 2 critics])
+            assert (counts == sparse.er_count(m.shape[-2], m.shape[-1], xi)).all(), (name, path)
 
 
 def test_split_critic_is_the_feature_block_then_the_head(sccd_round):
@@ -55,8 +67,8 @@ def test_split_critic_is_the_feature_block_then_the_head(sccd_round):
 
 def test_server_distillation_lowers_its_loss_within_the_pruned_masks(sccd_round):
     config, _, strategy, state = sccd_round
-    payloads = jax.vmap(strategy.upload, in_axes=(0, None))(state.clients, state.server)
-    server, averaged = strategy.aggregate(state.server, payloads, strategy.weights(state.clients))
+    payloads = jax.jit(jax.vmap(strategy.upload, in_axes=(0, None)))(state.clients, state.server)
+    server, averaged = jax.jit(strategy.aggregate)(state.server, payloads, strategy.weights(state.clients))
     np.testing.assert_allclose(averaged["actor"]["params"]["SparseMLP_0"]["SparseDense_1"]["bias"],
                                payloads["actor"]["params"]["SparseMLP_0"]["SparseDense_1"]["bias"].mean(0), rtol=1e-6)
     server, out = jax.jit(strategy.commit)(server, averaged, payloads)

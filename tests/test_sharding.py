@@ -13,14 +13,23 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _fake_devices(n: int) -> dict:
-    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={n}", JAX_PLATFORMS="cpu")
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={n}".strip()
+    env = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu")
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
     return env
 
 
-def test_1_2_4_8_devices_match_one_device_for_fedavg_and_distillation():
-    # Ours+QAvg: averaging, top-k pruning and AM; FRD: distillation of a sharded set of clients
-    done = subprocess.run([sys.executable, str(ROOT / "tests" / "sharded_check.py"), "Ours+QAvg", "FRD"],
+# Ours+QAvg: averaging, top-k pruning and AM over 2 devices (a real cross-device reduction, 4 clients each)
+# in the fast tier; over 1 (the sharded path, bit-equal), 4 and 8 (down to one client each), and FRD's
+# distillation of a sharded set of clients, in the slow one: each count is a program of its own. The fast
+# tier shards FRD over two processes (test_two_processes_over_loopback_equal_one_process).
+@pytest.mark.parametrize("method,counts", [
+    ("Ours+QAvg", "2"),
+    pytest.param("Ours+QAvg", "1,4,8", marks=pytest.mark.slow),
+    pytest.param("FRD", "1,2,4,8", marks=pytest.mark.slow),
+])
+def test_sharded_over_devices_matches_one_device_for_fedavg_and_distillation(method, counts):
+    done = subprocess.run([sys.executable, str(ROOT / "tests" / "sharded_check.py"), counts, method],
                           env=_fake_devices(8), capture_output=True, text=True, timeout=1200)
     assert done.returncode == 0, done.stderr[-3000:]
     result = json.loads(done.stdout.strip().splitlines()[-1])
@@ -30,7 +39,9 @@ def test_1_2_4_8_devices_match_one_device_for_fedavg_and_distillation():
         assert r["worst_rel"] < 1e-5, (name, r)
         assert r["all_reduce"] == (devices > 1), (name, r)  # aggregation became a cross-device reduction
         assert r["clients_share"] == pytest.approx(1 / devices), (name, r)  # per-device memory 1/devices
-    assert result["Ours+QAvg/1"]["bit_equal"] and result["FRD/1"]["bit_equal"]
+    assert set(result) == {f"{method}/{n}" for n in counts.split(",")}
+    if "1" in counts.split(","):
+        assert result[f"{method}/1"]["bit_equal"]
 
 
 def test_clients_must_divide_over_devices(tmp_path, capsys):
@@ -39,7 +50,8 @@ def test_clients_must_divide_over_devices(tmp_path, capsys):
     assert main(argv) == 2  # this process has one device: asking for two is the error
     assert "devices: got 2; this job sees 1 device(s)" in capsys.readouterr().err
     code = ("from experiments.cli import main; import sys; sys.exit(main(['run', '--clients', '3', '--devices', '2', "
-            f"'--rounds', '1', '--local-steps', '4', '--no-progress', '--out', {str(tmp_path)!r}]))")
+            "'--rounds', '1', '--local-steps', '4', '--method', 'QAvg', '--td3.hidden', '8', '--td3.batch-size', '4', "
+            f"'--td3.warmup-steps', '2', '--no-progress', '--out', {str(tmp_path)!r}]))")
     done = subprocess.run([sys.executable, "-c", code], env=_fake_devices(2), capture_output=True, text=True,
                           timeout=600)
     assert done.returncode == 2 and "clients: got 3, which does not divide over 2 devices" in done.stderr
@@ -52,8 +64,12 @@ def test_clients_must_divide_over_devices(tmp_path, capsys):
 
 def test_bench_times_the_sharded_path_beside_the_unsharded_one(tmp_path):
     out = tmp_path / "bench.json"
-    code = ("from experiments.cli import main; import sys; sys.exit(main(['bench', '--clients', '2', '--steps', '2', "
-            f"'--repeats', '1', '--hidden', '8', '--batch-size', '4', '--devices', '2', '--out', {str(out)!r}]))")
+    # the FLOP model compiles every piece of the update; it is the same with or without sharding, and its
+    # own tests are in test_experiments.py. Sharding places the clients whatever their method: plain QAvg.
+    code = ("from experiments import bench; bench.update_cost = lambda *a: {'flops': 1.0, 'bytes': 1.0}; "
+            "from experiments.cli import main; import sys; sys.exit(main(['bench', '--method', 'QAvg', '--clients', "
+            "'2', '--steps', '2', '--repeats', '1', '--hidden', '8', '--batch-size', '4', '--devices', '2', "
+            f"'--out', {str(out)!r}]))")
     done = subprocess.run([sys.executable, "-c", code], env=_fake_devices(2), capture_output=True, text=True,
                           timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]

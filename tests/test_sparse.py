@@ -51,6 +51,20 @@ def test_smallest_k_equals_stable_argsort_ranks_with_ties_and_infs():
             np.testing.assert_array_equal(np.asarray(fn(jnp.asarray(scores), k)), rank < k)
 
 
+def test_smallest_k_rows_of_mixed_lengths_equal_smallest_k_of_each_row():
+    # rows of equal length are stacked and selected in one loop; each row keeps its own k
+    rng = np.random.default_rng(1)
+    rows = [rng.integers(-3, 4, shape).astype(np.float32) for shape in ((3, 7), (1, 12), (2, 7), (1, 1))]
+    ks = [np.array([0, 3, 7]), np.array([5]), np.array([8, 2]), np.array([1])]
+    got = jax.jit(sparse.smallest_k_rows)([jnp.asarray(r) for r in rows], [jnp.asarray(k) for k in ks])
+    assert [g.shape for g in got] == [r.shape for r in rows]
+    for g, r, k in zip(got, rows, ks):
+        for row, picked, kk in zip(r, np.asarray(g), k):
+            np.testing.assert_array_equal(picked, np.asarray(sparse.smallest_k(jnp.asarray(row), kk)))
+            assert picked.sum() == min(kk, row.size)
+    assert sparse.smallest_k_rows([], []) == []
+
+
 def test_agent_init_exact_layer_counts_and_masked_weights():
     config = small_config()  # hidden 16, S 0.5 -> xi 4
     td3 = make_td3(config, 3, 1, 2.0)
@@ -112,17 +126,25 @@ def _train_batch(key, n=8):
     )
 
 
+def _train(td3, agent, steps: int, batch_at):
+    """`steps` critic, actor and target updates, batch `batch_at(i)` and key 10 + i at step i (jitted)."""
+    def one(i, agent):
+        batch = batch_at(i)
+        agent, _ = update_critic(td3, agent, batch, jax.random.fold_in(jax.random.key(10), i))
+        agent, _ = update_actor(td3, agent, batch)
+        return update_targets(td3, agent)
+
+    return jax.jit(lambda a: jax.lax.fori_loop(0, steps, one, a))(agent)
+
+
 def test_drop_grow_agent_counts_and_adam_moments_reset():
     config = small_config()
     td3 = make_td3(config, 3, 1, 2.0)
     agent = init_agent(td3, jax.random.key(0), jax.random.key(1))
     batch = _train_batch(jax.random.key(2))
-    for i in range(3):  # nonzero Adam moments everywhere active
-        agent, _ = update_critic(td3, agent, batch, jax.random.key(10 + i))
-        agent, _ = update_actor(td3, agent, batch)
-        agent = update_targets(td3, agent)
+    agent = _train(td3, agent, 3, lambda i: batch)  # nonzero Adam moments everywhere active
     before = agent
-    after = drop_grow_agent(agent, jax.random.key(7), jnp.asarray(0.3))
+    after = jax.jit(drop_grow_agent)(agent, jax.random.key(7), jnp.asarray(0.3))
     for name in ("actor", "critic", "aux"):
         old, new = getattr(before, name), getattr(after, name)
         adam = new.opt_state[0]
@@ -153,11 +175,7 @@ def test_masks_unchanged_by_optimizer_steps():
     td3 = make_td3(config, 3, 1, 2.0)
     agent = init_agent(td3, jax.random.key(0), jax.random.key(1))
     masks0 = (agent.actor.masks, agent.critic.masks)
-    for i in range(5):
-        batch = _train_batch(jax.random.key(i))
-        agent, _ = update_critic(td3, agent, batch, jax.random.key(100 + i))
-        agent, _ = update_actor(td3, agent, batch)
-        agent = update_targets(td3, agent)
+    agent = _train(td3, agent, 5, lambda i: _train_batch(jax.random.fold_in(jax.random.key(0), i)))
     chex.assert_trees_all_equal((agent.actor.masks, agent.critic.masks), masks0)
     for net, target in ((agent.actor, agent.actor_target), (agent.critic, agent.critic_target)):
         for path, m in flat(net.masks).items():

@@ -13,6 +13,7 @@ from envs import DynamicEnv, make_task
 from envs.host import LUNARLANDER, _ObstacleMix, _seed, make_bipedal_hardcore, make_lunar_lander
 from envs.pendulum import PENDULUM
 from experiments.cli import main
+from tests.helpers import short_episodes
 
 
 def _rollout(env: DynamicEnv, key, clients: int, steps: int):
@@ -156,8 +157,11 @@ def _tiny_argv(tmp_path, task, *extra):
 
 
 @pytest.mark.parametrize("task", ["cartpole", "lunarlander", "bipedalwalkerhardcore"])  # pendulum: test_cli
-def test_short_run_of_each_classic_and_box2d_task(tmp_path, task):
+def test_short_run_of_each_classic_and_box2d_task(tmp_path, task, monkeypatch):
     # the plain baseline: the modules are exercised elsewhere, here the task inside the round is what counts
+    horizon = {"cartpole": 500, "lunarlander": 1000, "bipedalwalkerhardcore": 2000}[task]  # gymnasium's
+    assert envs.TASKS[task].max_episode_steps == horizon
+    short_episodes(monkeypatch, task)
     pool = getattr(envs.TASKS[task], "pool", None)
     opened = len(pool) if pool is not None else 0
     assert main(_tiny_argv(tmp_path, task, "--method", "QAvg", "--env.obs-noise", "0.5")) == 0

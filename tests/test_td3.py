@@ -13,7 +13,7 @@ from tests.helpers import index, np_mlp, small_config
 def _setup(gamma=0.9):
     config = small_config(td3=TD3Config(hidden=8, batch_size=4, warmup_steps=4, gamma=gamma))
     td3 = make_td3(config, 3, 1, 2.0)
-    agent = init_agent(td3, jax.random.key(0), jax.random.key(1))
+    agent = jax.jit(lambda k0, k1: init_agent(td3, k0, k1))(jax.random.key(0), jax.random.key(1))
     # distinct targets so that the target path is really exercised
     agent = agent.replace(
         actor_target=jax.tree.map(lambda x: 0.9 * x, agent.actor_target),
@@ -43,7 +43,7 @@ def _np_q(critic_params, critic_masks, i, obs, act):
 def test_td_target_by_hand_with_termination():
     td3, agent, batch = _setup()
     key = jax.random.key(9)
-    y = np.asarray(td_target(td3, agent, batch, key))
+    y = np.asarray(jax.jit(lambda a, b, k: td_target(td3, a, b, k))(agent, batch, key))
     # the same noise the function draws
     a_t, _ = _np_actor(agent.actor_target, agent.actor.masks, np.asarray(batch.next_obs))
     noise = np.asarray(jax.random.normal(key, (4, 1))) * 0.2 * 2.0
@@ -71,7 +71,7 @@ def test_critic_and_actor_loss_by_hand():
 def test_target_smoothing_noise_is_clipped():
     td3, agent, batch = _setup()
     td3 = td3._replace(policy_noise=100.0, noise_clip=0.1)
-    a = np.asarray(target_action(td3, agent, batch.next_obs, jax.random.key(0)))
+    a = np.asarray(jax.jit(lambda a, o, k: target_action(td3, a, o, k))(agent, batch.next_obs, jax.random.key(0)))
     a_t, _ = _np_actor(agent.actor_target, agent.actor.masks, np.asarray(batch.next_obs))
     dev = np.abs(a - np.clip(a_t, -2, 2))
     assert dev.max() <= 0.1 * 2.0 + 1e-6 and dev.max() > 0.1
@@ -82,13 +82,13 @@ def test_update_steps_lower_their_losses_and_soft_update():
     key = jax.random.key(1)
     y = td_target(td3, agent, batch, key)
     before = critic_loss(td3, agent.critic.params, agent.critic.masks, batch, y)[0]
-    for _ in range(20):
-        agent, _ = update_critic(td3, agent, batch, key)
+    # jitted loops: the same steps, compiled once instead of dispatched op by op
+    critic_steps = jax.jit(lambda a: jax.lax.fori_loop(0, 20, lambda _, a: update_critic(td3, a, batch, key)[0], a))
+    agent = critic_steps(agent)
     after = critic_loss(td3, agent.critic.params, agent.critic.masks, batch, y)[0]
     assert after < before
     a0 = actor_loss(td3, agent.actor.params, agent.actor.masks, agent.critic.variables, batch.obs)
-    for _ in range(10):
-        agent, _ = update_actor(td3, agent, batch)
+    agent = jax.jit(lambda a: jax.lax.fori_loop(0, 10, lambda _, a: update_actor(td3, a, batch)[0], a))(agent)
     a1 = actor_loss(td3, agent.actor.params, agent.actor.masks, agent.critic.variables, batch.obs)
     assert a1 < a0
     online = {"k": jnp.array([[1.0, 2.0]])}
