@@ -12,7 +12,7 @@ from experiments.grid import load_grid
 from experiments.presets import table_cells
 from experiments.runner import Cell, Interrupted, RunError, run_cells, run_group
 from fdrl_jax.config import ConfigError, TD3Config
-from tests.helpers import TINY, small_config
+from tests.helpers import TINY, TINY_ARGV, small_config
 
 
 def _rows(folder):
@@ -387,20 +387,17 @@ def test_bench_peer_missing_is_a_clear_error(capsys, monkeypatch):
 def test_compile_only_compiles_each_group_once_and_writes_nothing(tmp_path, monkeypatch, capsys):
     from experiments.runner import compile_groups
 
-    td3 = TD3Config(hidden=8, batch_size=4, warmup_steps=3)
-    base = small_config(td3=td3)
-    cells = [Cell("a", base), Cell("b", base.replace(seed=7)), Cell("c", small_config(method="QAvg", td3=td3))]
+    base = small_config(**TINY)  # a and b: the program of test_a_group_too_large_...'s first two cells
+    cells = [Cell("a", base), Cell("b", base.replace(seed=7)), Cell("c", small_config(**{**TINY, "method": "FedKL"}))]
     rows, errors = compile_groups(cells)
     assert errors == []
-    assert [r["cells"] for r in rows] == [["a", "b"], ["c"]]  # seeds share a program; plain TD3 is another
+    assert [r["cells"] for r in rows] == [["a", "b"], ["c"]]  # seeds share a program; another method is another
     assert [r["runs"] for r in rows] == [2 * base.seeds, base.seeds]
     assert all(r["compile_s"] > 0 and r["device_bytes"] > 0 for r in rows)
     monkeypatch.chdir(tmp_path)
     (tmp_path / "runs").write_text("not a folder")  # the default --out: no matter, as nothing is written
     # cell c's configuration: its program comes from the session's compilation cache
-    assert main(["run", "--compile-only", "--method", "QAvg", "--clients", "3", "--rounds", "4", "--local-steps",
-                 "10", "--chunk-rounds", "2", "--td3.hidden", "8", "--td3.batch-size", "4",
-                 "--td3.warmup-steps", "3"]) == 0
+    assert main(["run", "--compile-only", *TINY_ARGV, "--method", "FedKL"]) == 0
     assert "compile" in capsys.readouterr().out
     assert [p.name for p in tmp_path.iterdir()] == ["runs"] and (tmp_path / "runs").read_text() == "not a folder"
 
