@@ -416,10 +416,10 @@ def test_a_group_too_large_for_the_device_runs_as_programs_that_fit(tmp_path, mo
     assert errors == [] and [s["batched_runs"] for s in summaries] == [4, 4, 2]
     batched = [json.loads((out / c.name / "config.json").read_text())["batched_with"] for c in cells]
     assert batched == [["c0", "c1"], ["c0", "c1"], ["c2"]]
-    monkeypatch.setattr(runner, "memory_budget", lambda devices: None)  # unknown: one program
-    run_group(cells, tmp_path / "together", progress=False)
-    for c in cells:  # split or together, the same numbers
-        assert _rows(out / c.name) == _rows(tmp_path / "together" / c.name)
+    monkeypatch.setattr(runner, "memory_budget", lambda devices: None)
+    for c in cells[:2]:  # split, the same numbers as alone (TINY's program; batched = alone: the grid test)
+        run_group([c], tmp_path / "alone", progress=False)
+        assert _rows(out / c.name) == _rows(tmp_path / "alone" / c.name)
 
     # a cell that cannot fit alone: one line naming it and what to change, exit 2, nothing written
     monkeypatch.setattr(runner, "memory_budget", lambda devices: per_cell // 2)

@@ -143,12 +143,13 @@ def test_afedpg_orders_by_compute_time_and_calibrates_eta_to_the_median_norm():
     assert int(server2["k"]) == 3
 
 
-# Every method with both modules (Ours+X) in the fast tier: its own aggregation and client hooks (each
-# checked by hand above), ST's pruning of what it shares and AM inside the client, in one round; Ours+QAvg's
-# and Ours+SCCD's rounds are test_round.py's st_runs and test_sccd.py's sccd_round. Plain X (the same path
-# without the two wrappers), the ablations ST+X and AM+X, and those two here in the slow tier: each variant
-# is a program of its own, 10-30 s of compiling on 2 cores.
-FAST = {"Ours+FRL", "Ours+AFedPG", "Ours+FRD", "Ours+FedKL"}
+# The methods with client hooks of their own, with both modules (Ours+X), in the fast tier: each method's
+# aggregation and hooks (checked by hand above), ST's pruning of what it shares and AM inside the client, in
+# one round; Ours+QAvg's and Ours+SCCD's rounds are test_round.py's st_runs and test_sccd.py's sccd_round.
+# Ours+FRL (QAvg's path with a sample-weighted mean, checked above), plain X (the same path without the two
+# wrappers) and the ablations ST+X and AM+X in the slow tier: each variant is a program of its own, 10-30 s
+# of compiling on 2 cores.
+FAST = {"Ours+AFedPG", "Ours+FRD", "Ours+FedKL"}
 VARIANTS = [prefix + base if prefix + base in FAST else pytest.param(prefix + base, marks=pytest.mark.slow)
             for base in ("QAvg", "FRL", "AFedPG", "SCCD", "FRD", "FedKL") for prefix in ("", "ST+", "AM+", "Ours+")]
 
