@@ -4,13 +4,12 @@ import sys
 
 import gymnasium as gym
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import envs
 from envs import DynamicEnv, make_task
-from envs.host import LUNARLANDER, _ObstacleMix, _seed, make_bipedal_hardcore, make_lunar_lander
+from envs.host import _ObstacleMix, _seed, make_bipedal_hardcore, make_lunar_lander
 from envs.pendulum import PENDULUM
 from experiments.cli import main
 from tests.helpers import short_episodes
