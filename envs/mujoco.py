@@ -22,7 +22,9 @@ import jax
 
 from envs.base import Task, TaskUnavailable
 
-BACKENDS = ("mjx", "generalized", "positional", "spring")
+# Brax's physics pipelines, and "mujoco": MuJoCo C on the host (envs.mujoco_host), the same model and task code
+HOST_BACKEND = "mujoco"
+BACKENDS = ("mjx", HOST_BACKEND, "generalized", "positional", "spring")
 # "brax": each task's own solver settings, as Brax ships them. "fast": Newton with 1 iteration and 4
 # line-search iterations on every task, the settings Brax itself uses for ant and humanoid on MJX. The
 # planar tasks' MJCF defaults (4 iterations, up to 50 line-search steps) run as device-side while loops
@@ -37,14 +39,27 @@ SPECS = {
     "ant": ("ant", 27, 8),
     "humanoid": ("humanoid", 244, 17),
 }
+# "auto": the faster engine for a batch of B environments stepped together (runs x clients). On a CPU, MuJoCo C
+# at every B. On a GPU, MuJoCo C up to the B below and MJX beyond: the crossovers of `fdrl bench-envs
+# --backend mjx,mujoco` (BENCHMARKS.md), ms per step of the whole batch, MJX / C on the host's 16 threads:
+#   task          B=5          B=128        B=2048
+#   (measured rows in BENCHMARKS.md)
+HOST_UP_TO = {"halfcheetah": 1 << 30, "hopper": 1 << 30, "walker2d": 1 << 30, "ant": 64, "humanoid": 16}
 NOMINAL = {"mass": 1.0, "friction": 1.0}
 MUJOCO_TD3 = {"warmup_steps": 10_000}  # TD3's start steps on MuJoCo (Fujimoto et al.): one round here
 
 
+def default_backend(name: str, batch: int, platform: str) -> str:
+    """The faster physics engine for `batch` environments of `name` on JAX platform `platform`."""
+    if platform == "cpu" or batch <= HOST_UP_TO[name]:
+        return HOST_BACKEND
+    return "mjx"
+
+
 @functools.cache
 def brax_env(name: str, backend: str = "mjx", solver: str = "brax"):
-    """The Brax environment (cached: one per task, backend and solver)."""
-    if backend not in BACKENDS:
+    """The Brax environment (cached: one per task, Brax pipeline and solver)."""
+    if backend not in BACKENDS or backend == HOST_BACKEND:
         raise ValueError(f"env.backend: got {backend!r}; allowed: {', '.join(BACKENDS)}")
     try:
         with _prints_logged():  # mujoco.mjx prints two lines about its optional warp backend on import
@@ -120,6 +135,29 @@ def _with_system(env, sys):
         env.sys = old
 
 
+@contextlib.contextmanager
+def _env_with_physics(name: str, backend: str, solver: str, params):
+    """Brax's environment of the task, its physics those of one client for the calls traced inside."""
+    if backend == HOST_BACKEND:
+        from envs.mujoco_host import host_env, host_physics_of
+
+        env, pipeline = host_env(name, solver)
+        with _with_system(env, scaled_system(env.sys, params)) as e, host_physics_of(pipeline, params):
+            yield e
+    else:
+        env = brax_env(name, backend, solver)
+        with _with_system(env, scaled_system(env.sys, params)) as e:
+            yield e
+
+
+def _prepare(name: str, backend: str, solver: str):
+    if backend == HOST_BACKEND:
+        from envs.mujoco_host import host_env
+
+        return host_env(name, solver)
+    return brax_env(name, backend, solver)
+
+
 def make_mujoco_task(name: str, backend: str = "mjx", solver: str = "brax") -> Task:
     _, obs_dim, act_dim = SPECS[name]
 
@@ -127,9 +165,8 @@ def make_mujoco_task(name: str, backend: str = "mjx", solver: str = "brax") -> T
     # round calls reset and step in several places), which halves the time spent tracing.
     @jax.jit
     def reset(key, params):
-        env = brax_env(name, backend, solver)
-        with _with_system(env, scaled_system(env.sys, params)) as e:
-            return e.reset(key)
+        with _env_with_physics(name, backend, solver, params) as env:
+            return env.reset(key)
 
     def observe(state, params):
         del params
@@ -137,9 +174,8 @@ def make_mujoco_task(name: str, backend: str = "mjx", solver: str = "brax") -> T
 
     @jax.jit
     def step(state, action, params):
-        env = brax_env(name, backend, solver)
-        with _with_system(env, scaled_system(env.sys, params)) as e:
-            new = e.step(state, action)
+        with _env_with_physics(name, backend, solver, params) as env:
+            new = env.step(state, action)
         # Brax's wrappers keep the episode's bookkeeping in `info`; the bare env's `done` is termination.
         return new, new.reward, new.done > 0
 
@@ -157,7 +193,7 @@ def make_mujoco_task(name: str, backend: str = "mjx", solver: str = "brax") -> T
         default_local_steps=10_000,  # the paper: communication every 10,000 steps, 100 rounds
         default_rounds=100,
         td3_defaults=MUJOCO_TD3,
-        prepare=lambda: brax_env(name, backend, solver),
+        prepare=lambda: _prepare(name, backend, solver),
         costly_reset=True,
     )
 

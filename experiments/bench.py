@@ -13,6 +13,8 @@ from the state pytree; peak device memory where the backend reports it (GPUs).
 """
 from __future__ import annotations
 
+import dataclasses
+
 import time
 
 import jax
@@ -50,7 +52,8 @@ def bench_updates(config: Config, clients: int, seeds: int = 1, steps: int = 100
                   devices: int | None = None) -> dict:
     """`devices`: time the sharded code path, clients split over that many devices (fdrl_jax.sharding)."""
     config = validate(config.replace(clients=clients, seeds=seeds, rounds=1, local_steps=steps))
-    env = envs.make_env(config.task, config.env)
+    backend = envs.resolve_backend(config.task, config.env.backend, clients * seeds)
+    env = envs.make_env(config.task, dataclasses.replace(config.env, backend=backend))
     fed = make_federation(config, env, make_strategy(config, env))
     warmup = config.td3.warmup_steps
 
@@ -97,7 +100,7 @@ def bench_updates(config: Config, clients: int, seeds: int = 1, steps: int = 100
     per_client = client_bytes(jax.tree.map(lambda x: x[0, 0], state))
     return {
         "task": config.task, "label": config.label, "clients": clients, "seeds": seeds, "steps": steps,
-        "devices": devices,
+        "devices": devices, "backend": backend if config.task in envs.MUJOCO_TASKS else None,
         "hidden": config.td3.hidden, "batch_size": config.td3.batch_size,
         "compile_s": compile_s, "median_s": median, "spread": spread,
         "client_updates_per_s": updates / median,
@@ -119,8 +122,9 @@ def _with_model(row: dict, cost: dict) -> dict:
 
 def main_bench(config: Config, clients: list[int], seeds: list[int], steps: int, repeats: int, plain: bool,
                out: str | None, peer: int = 0, peer_steps: int = 1000, devices: list[int] | None = None,
-               pieces: list[int] | None = None) -> list[dict]:
-    """Every (K, seeds) of `config`, plain TD3 beside it (`plain`), and stable-baselines3's TD3 with `peer`
+               pieces: list[int] | None = None, backends: list[str] | None = None) -> list[dict]:
+    """Every (K, seeds) of `config` on each of `backends` (the MuJoCo tasks' physics engines; default: the
+    config's), plain TD3 beside it (`plain`), and stable-baselines3's TD3 with `peer`
     agents timed one after another (0: no peer); `pieces`: the client counts at which each piece of
     `config`'s update is also timed alone (experiments/profile.py). Rows go to `out` as they come; a
     table is printed last."""
@@ -135,7 +139,9 @@ def main_bench(config: Config, clients: list[int], seeds: list[int], steps: int,
         raise ConfigError("pieces", f"got {missing[0]}; each must be one of the client counts timed "
                           f"({', '.join(map(str, clients))})")
     console = Console(width=160)
-    labels = [config] + ([config.replace(st=False, am=False)] if plain else [])
+    engines = backends if backends and config.task in envs.MUJOCO_TASKS else [config.env.backend]
+    labels = [v.replace(env=dataclasses.replace(v.env, backend=b)) for b in engines
+              for v in [config] + ([config.replace(st=False, am=False)] if plain else [])]
     rows: list[dict] = []
     peer_row = None
     if peer:
@@ -166,7 +172,8 @@ def main_bench(config: Config, clients: list[int], seeds: list[int], steps: int,
                     row["x_sb3"] = row["client_updates_per_s"] / peer_row["client_updates_per_s"]
                 rows.append(row)
                 mem = row["bytes_per_client"]
-                console.print(f"{row['label']:>12} {row['task']} K={k:<5d} seeds={s:<3d} "
+                on = f" on {row['backend']}" if row["backend"] else ""
+                console.print(f"{row['label']:>12} {row['task']}{on} K={k:<5d} seeds={s:<3d} "
                               f"{row['client_updates_per_s']:12,.0f} client-updates/s (spread {row['spread']:.1%})  "
                               f"compile {row['compile_s']:.1f} s  per client: buffer {mem['buffer'] / 1e6:.1f} MB, "
                               f"params {mem['params'] / 1e6:.2f} MB, optimizer {mem['optimizer'] / 1e6:.2f} MB")
@@ -182,19 +189,20 @@ def main_bench(config: Config, clients: list[int], seeds: list[int], steps: int,
                 if c.label not in costs:
                     costs[c.label] = update_cost(c, envs.make_env(c.task, c.env))
                 row.update(_with_model(row, costs[c.label]))
-                if k in (pieces or []) and c is config and s == seeds[0]:
+                if k in (pieces or []) and c is labels[0] and s == seeds[0]:
                     from experiments.profile import profile_pieces, profile_table
 
                     row["profile"] = profile_pieces(c, envs.make_env(c.task, c.env), k, cost=costs[c.label])
                     console.print(profile_table(row["profile"], row["median_s"] / steps))
                 if out:
                     write_json(out, rows)
-            pair = [r for r in rows if r.get("clients") == k and r.get("seeds") == s and "devices" in r
-                    and r["devices"] is None]
-            if plain and len(pair) == 2:
-                full, base = pair
-                full["x_plain_time"] = base["client_updates_per_s"] / full["client_updates_per_s"]
-                console.print(f"   ST + AM cost: {full['x_plain_time']:.2f}x plain TD3's time per update")
+            for b in engines if plain else []:
+                pair = [r for r in rows if r.get("clients") == k and r.get("seeds") == s and "devices" in r
+                        and r["devices"] is None and r["backend"] in (b, None)]
+                if len(pair) == 2:
+                    full, base = pair
+                    full["x_plain_time"] = base["client_updates_per_s"] / full["client_updates_per_s"]
+                    console.print(f"   ST + AM cost: {full['x_plain_time']:.2f}x plain TD3's time per update")
     if out:
         write_json(out, rows)
     console.print(summary_table(rows))
@@ -207,12 +215,12 @@ def summary_table(rows: list[dict]):
     learner = [r for r in rows if "clients" in r and r.get("devices") is None and r.get("fits", True)]
     device = learner[0]["device"] if learner else ""
     table = Table(title=f"client-updates/s on {device} (jax {jax.__version__})")
-    for col in ("method", "task", "K", "seeds", "updates/s", "spread", "x plain time", "x SB3", "GFLOP/update",
+    for col in ("method", "task", "physics", "K", "seeds", "updates/s", "spread", "x plain time", "x SB3", "GFLOP/update",
                 "MB/update", "% roofline", "compile s"):
         table.add_column(col, justify="right")
     for r in learner:
         fraction = r.get("roofline_fraction")
-        table.add_row(r["label"], r["task"], str(r["clients"]), str(r["seeds"]), f"{r['client_updates_per_s']:,.0f}",
+        table.add_row(r["label"], r["task"], r.get("backend") or "", str(r["clients"]), str(r["seeds"]), f"{r['client_updates_per_s']:,.0f}",
                       f"{r['spread']:.1%}", f"{r['x_plain_time']:.2f}" if "x_plain_time" in r else "",
                       f"{r['x_sb3']:.0f}" if "x_sb3" in r else "", f"{r['flops_per_update'] / 1e9:.3f}",
                       f"{r['bytes_per_update'] / 1e6:.1f}", f"{100 * fraction:.1f}" if fraction is not None else "",

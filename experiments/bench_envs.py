@@ -49,7 +49,9 @@ def make_stepper(env: envs.DynamicEnv, batch: int, steps: int, shared_reset: boo
 
 
 def bench_env(task: str, batch: int, steps: int, repeats: int = 5, env_config: EnvConfig | None = None) -> dict:
-    env = envs.make_env(task, env_config or EnvConfig())
+    env_config = env_config or EnvConfig()
+    backend = envs.resolve_backend(task, env_config.backend, batch) if task in envs.MUJOCO_TASKS else "jax"
+    env = envs.make_env(task, env_config, batch)
     run = jax.jit(make_stepper(env, batch, steps))
     t0 = time.perf_counter()
     compiled = run.lower(jax.random.key(0)).compile()
@@ -57,7 +59,7 @@ def bench_env(task: str, batch: int, steps: int, repeats: int = 5, env_config: E
     keys = itertools.count(1)  # a fresh key per call: the warm-up's 1, then 2, 3, ...
     median, spread = median_spread(timed_calls(lambda: compiled(jax.random.key(next(keys))), repeats))
     return {
-        "task": task, "solver": (env_config or EnvConfig()).solver,
+        "task": task, "backend": backend, "solver": env_config.solver,
         "batch": batch,
         "steps": steps,
         "compile_s": compile_s,
@@ -70,26 +72,27 @@ def bench_env(task: str, batch: int, steps: int, repeats: int = 5, env_config: E
 
 
 def main_bench(tasks: list[str], batches: list[int], steps: int, repeats: int, out: str | None,
-               backend: str = "mjx", solver: str = "brax") -> list[dict]:
+               backends: tuple[str, ...] = ("mjx", "mujoco"), solver: str = "brax") -> list[dict]:
+    """Each task at each batch size, the MuJoCo tasks on each of `backends` side by side."""
     from rich.console import Console
     from rich.table import Table
 
     console = Console()
     rows = []
     for task in tasks:
-        for batch in batches:
+        for batch, backend in itertools.product(batches, backends if task in envs.MUJOCO_TASKS else ["auto"]):
             n = steps if task in envs.MUJOCO_TASKS else steps * 10  # classic steps are ~1000x cheaper
             row = bench_env(task, batch, n, repeats, EnvConfig(backend=backend, solver=solver))
             rows.append(row)
-            console.print(f"{task:>22} batch {batch:5d}: {row['env_steps_per_s']:12.0f} steps/s  "
+            console.print(f"{task:>14} {row['backend']:>6} batch {batch:5d}: {row['env_steps_per_s']:12.0f} steps/s  "
                           f"({row['step_ms']:.3f} ms/step, spread {row['spread']:.1%})  compile {row['compile_s']:.1f} s")
             if out:
                 write_json(out, rows)
     table = Table(title=f"env steps per second on {jax.devices()[0].device_kind} (jax {jax.__version__})")
-    for col in ("task", "batch", "steps/s", "ms/step", "compile s"):
+    for col in ("task", "physics", "batch", "steps/s", "ms/step", "compile s"):
         table.add_column(col, justify="right")
     for r in rows:
-        table.add_row(r["task"], str(r["batch"]), f"{r['env_steps_per_s']:.0f}", f"{r['step_ms']:.3f}",
+        table.add_row(r["task"], r["backend"], str(r["batch"]), f"{r['env_steps_per_s']:.0f}", f"{r['step_ms']:.3f}",
                       f"{r['compile_s']:.1f}")
     console.print(table)
     return rows

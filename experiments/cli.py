@@ -108,6 +108,9 @@ def _parser() -> OneLineParser:
     learner.add_argument("--hidden", type=_positive_int, default=256, help="network width (default: 256)")
     learner.add_argument("--batch-size", type=_positive_int, default=256, help="minibatch (default: 256)")
     learner.add_argument("--plain", action="store_true", help="also time plain TD3 (no ST, no AM), side by side")
+    learner.add_argument("--backend", type=_backends, default="auto",
+                         help="comma list of physics engines of the MuJoCo tasks, timed side by side "
+                         "(auto, mjx, mujoco, ...; default: auto, the faster for each batch)")
     learner.add_argument("--solver", choices=["brax", "fast"], default="brax",
                          help="MJX solver settings of the MuJoCo tasks (envs/mujoco.py: SOLVERS; default: brax)")
     learner.add_argument("--peer", type=_non_negative_int, default=0, metavar="N",
@@ -132,7 +135,9 @@ def _parser() -> OneLineParser:
     bench.add_argument("--steps", type=_positive_int, default=100,
                        help="steps per timed call for MuJoCo; 10x for the classic tasks (default: 100)")
     bench.add_argument("--repeats", type=_positive_int, default=5, help="timed calls (default: 5)")
-    bench.add_argument("--backend", choices=["mjx", "generalized", "positional", "spring"], default="mjx")
+    bench.add_argument("--backend", type=_backends, default="mjx,mujoco",
+                       help="comma list of physics engines of the MuJoCo tasks, timed side by side (default: "
+                       "mjx,mujoco; also generalized, positional, spring)")
     bench.add_argument("--solver", choices=["brax", "fast"], default="brax",
                        help="MJX solver settings (envs/mujoco.py: SOLVERS; default: brax)")
     bench.add_argument("--out", type=_json_file, default=None, help="JSON file for the rows")
@@ -163,6 +168,16 @@ def _names(text: str) -> list[str]:
     bad = [t for t in names if not envs.is_known_task(t)]
     if not names or bad:
         raise argparse.ArgumentTypeError(f"unknown task {bad[0] if bad else text!r}; allowed: {', '.join(sorted(envs.TASKS))}")
+    return names
+
+
+def _backends(text: str) -> list[str]:
+    from envs import BACKENDS
+
+    names = [t.strip() for t in text.split(",") if t.strip()]
+    bad = [t for t in names if t not in ("auto", *BACKENDS)]
+    if not names or bad:
+        raise argparse.ArgumentTypeError(f"got {bad[0] if bad else text!r}; allowed: auto, {', '.join(BACKENDS)}")
     return names
 
 
@@ -234,6 +249,19 @@ def _positive_ints(text: str) -> list[int]:
     return values
 
 
+# the flags of `fdrl run`, `table` and `grid` that say how to run, not what
+_CONTROL = ("no_progress", "force", "resume", "checkpoint_every", "tensorboard", "devices", "coordinator",
+            "num_processes", "process_id", "compile_only")
+
+
+def run_config(argv: list[str]) -> Config:
+    """The validated Config that `fdrl run ARGV` runs (ConfigError on a bad value, as the command)."""
+    args = vars(_parser().parse_args(["run", *argv]))
+    for key in (*_CONTROL, "command", "out", "name"):
+        args.pop(key)
+    return validate(build_dataclass(Config, args))
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = _parser()
     namespace, unknown = parser.parse_known_args(argv)
@@ -249,12 +277,14 @@ def main(argv: list[str] | None = None) -> int:
         from experiments.bench_envs import main_bench
 
         return _bench("fdrl bench-envs", args["out"], (TaskUnavailable,), lambda: main_bench(
-            args["tasks"], args["batches"], args["steps"], args["repeats"], args["out"], args["backend"], args["solver"]))
+            args["tasks"], args["batches"], args["steps"], args["repeats"], args["out"], args["backend"],
+            args["solver"]))
     if command == "bench":
         from fdrl_jax.config import EnvConfig, TD3Config
 
         try:
-            config = validate(Config(task=args["task"], method=args["method"], env=EnvConfig(solver=args["solver"]),
+            config = validate(Config(task=args["task"], method=args["method"],
+                                     env=EnvConfig(backend=args["backend"][0], solver=args["solver"]),
                                      td3=TD3Config(hidden=args["hidden"], batch_size=args["batch_size"])))
         except ConfigError as err:
             sys.stderr.write(f"fdrl bench: error: {err}\n")
@@ -267,11 +297,10 @@ def main(argv: list[str] | None = None) -> int:
         return _bench("fdrl bench", args["out"], (TaskUnavailable, PeerUnavailable, ShardingError, ConfigError),
                       lambda: main_bench(config, args["clients"], args["seeds"], args["steps"], args["repeats"],
                                          args["plain"], args["out"], args["peer"], args["peer_steps"], args["devices"],
-                                         args["pieces"]))
+                                         args["pieces"], args["backend"]))
     if command == "report":
         return _report(args["folder"], args["out"], args["iqm"], not args["no_plots"])
-    control = {k: args.pop(k) for k in ("no_progress", "force", "resume", "checkpoint_every", "tensorboard", "devices",
-                                        "coordinator", "num_processes", "process_id", "compile_only")}
+    control = {k: args.pop(k) for k in _CONTROL}
     out, prog = args.pop("out"), f"fdrl {command}"
     try:
         if command == "run":

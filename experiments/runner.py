@@ -154,7 +154,7 @@ def first_non_finite(metrics: dict) -> tuple[str, int, int, int] | None:
     return name, run, i, client
 
 
-def _meta(cell: Cell, strategy, agent, buffer, group: list[Cell]) -> dict:
+def _meta(cell: Cell, strategy, agent, buffer, group: list[Cell], env) -> dict:
     config = cell.config
     spec = cell.spec or CellSpec(None, config.label, config.task, "")
     return {
@@ -168,6 +168,7 @@ def _meta(cell: Cell, strategy, agent, buffer, group: list[Cell]) -> dict:
         "sparsity": _layer_sparsity(agent),
         "replay_bytes_per_client": replay_bytes(buffer),
         "batched_with": [c.name for c in group],
+        "simulator": env.task.name,  # with the physics engine that env.backend "auto" picked (e.g. hopper-mujoco)
         "versions": {"fdrl_jax": fdrl_jax.__version__, "jax": jax.__version__, "python": platform.python_version()},
         "device": str(jax.devices()[0].device_kind),
         "backend": jax.default_backend(),
@@ -268,7 +269,8 @@ def plan_group(group: list[Cell], out_root: str | Path, *, force: bool = False, 
             raise RunError(f"{f.path} holds an unfinished run; pass --resume to continue it or --force to start over")
 
     config = todo[0][0].config
-    env = make_env(config.task, config.env)  # raises TaskUnavailable before anything is written
+    batch = config.clients * sum(c.config.seeds for c, _ in todo)  # environments stepped together
+    env = make_env(config.task, config.env, batch)  # raises TaskUnavailable before anything is written
     if len({c.config.env.obs_noise for c, _ in todo}) > 1:
         env = dataclasses.replace(env, noise_leaf=True)
     host = getattr(env.task, "host", False)
@@ -478,7 +480,7 @@ def run_group(group: list[Cell], out_root: str | Path, *, force: bool = False, r
             if primary:
                 f.path.mkdir(parents=True, exist_ok=True)
                 f.summary_path.unlink(missing_ok=True)  # a forced or resumed cell is unfinished until its new summary
-                f.write_json("config.json", _meta(c, strategy, first.agent, first.buffer, group))
+                f.write_json("config.json", _meta(c, strategy, first.agent, first.buffer, group, env))
             records.append(opened.enter_context(CellRecord(f, s, start, primary, tensorboard)))
         steady_s, steady_rounds = 0.0, 0
         steps_per_round = local_steps(config) * config.clients * sum(seeds)
@@ -558,6 +560,7 @@ def run_group(group: list[Cell], out_root: str | Path, *, force: bool = False, r
         "rounds_per_second": steady_rounds / steady_s if steady_s > 0 else None,
         "client_updates_per_second": steady_rounds * steps_per_round / steady_s if steady_s > 0 else None,
         "batched_runs": sum(seeds),
+        "devices": plan_devices(plan),  # that the clients were sharded over
         "resumed_at_round": start or None,
         "device": str(jax.devices()[0].device_kind),
     }

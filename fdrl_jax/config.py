@@ -78,7 +78,9 @@ class EnvConfig:
     obs_noise: float = 0.0  # psi: observations + psi * N(0, I), fresh every step (paper: 0, 1, 3 on MuJoCo)
     noise_mode: str = "additive"  # additive | append (psi * N(0, I_m) as m extra features)
     noise_features: int = 0  # m, for noise_mode append
-    backend: str = "mjx"  # Brax pipeline of the MuJoCo tasks: mjx | generalized | positional | spring
+    # physics engine of the MuJoCo tasks: auto (the faster for the run's batch on this platform, envs.mujoco.
+    # default_backend) | mjx | mujoco (MuJoCo C on the host) | generalized | positional | spring (Brax's)
+    backend: str = "auto"
     solver: str = "brax"  # MJX solver settings: brax (each task's own) | fast (Newton, 1 iteration, 4 line search)
     eval_episodes: int = 1  # per client per round, deterministic global actor
 
@@ -283,7 +285,7 @@ def validate(config: Config) -> Config:
     _check(e.noise_features >= 0, "env.noise_features", f"got {e.noise_features}; must be an integer >= 0")
     _check(e.noise_mode == "append" or e.noise_features == 0, "env.noise_features",
            f"got {e.noise_features}; only used with env.noise_mode append")
-    _choice(e.backend, "env.backend", envs.BACKENDS)
+    _choice(e.backend, "env.backend", ("auto", *envs.BACKENDS))
     _choice(e.solver, "env.solver", envs.SOLVERS)
     k = config.fedkl
     for name in ("policy_std", "kl_target", "global_target", "beta", "sigma"):

@@ -1,6 +1,7 @@
 """Small configurations, an independent NumPy forward pass for hand-checking the networks, and readers of
 compiled HLO text for the tests that count buffer copies."""
 import dataclasses
+import functools
 import math
 import re
 
@@ -34,6 +35,28 @@ def short_episodes(monkeypatch, task: str, steps: int = 50) -> None:
     MuJoCo or 2000 host steps per client check nothing in a test of a run's plumbing that 50 do not (the
     time limit has its own tests in test_envs.py and test_evaluation.py)."""
     monkeypatch.setitem(envs.TASKS, task, dataclasses.replace(envs.TASKS[task], max_episode_steps=steps))
+
+
+# Three clients' physics for the MuJoCo tests: nominal, heavier and slipperier, lighter and grippier
+PHYSICS = {"mass": np.array([1.0, 1.3, 0.8], np.float32), "friction": np.array([1.0, 0.7, 1.2], np.float32)}
+ROLLOUT_STEPS = 20
+
+
+def rollout_actions(act_dim: int, seed: int = 1) -> jax.Array:
+    return jax.random.uniform(jax.random.key(seed), (ROLLOUT_STEPS, 3, act_dim), minval=-1, maxval=1)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def task_rollout(task: envs.Task, keys, physics, actions):
+    """Three clients of `task`, each reset from its key with its physics, then stepped through `actions`
+    (steps, clients, act_dim): (reset observations, (observations, rewards, terminations) per step). One
+    program per task: the MuJoCo tests of one task share it (and the session's compilation cache)."""
+    def body(state, action):
+        state, reward, terminated = jax.vmap(task.step)(state, action, physics)
+        return state, (task.observe(state, None), reward, terminated)
+
+    first = jax.vmap(task.reset)(keys, physics)
+    return task.observe(first, None), jax.lax.scan(body, first, actions)[1]
 
 
 def make_env(config: Config) -> envs.DynamicEnv:

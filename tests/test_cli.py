@@ -22,7 +22,7 @@ from tests.helpers import TINY_ARGV
         (["--env.noise-mode", "multiplicative"], "env.noise_mode: got 'multiplicative'; allowed: additive, append"),
         (["--env.noise-features", "4"], "env.noise_features: got 4; only used with env.noise_mode append"),
         (["--env.physics", "mass"], "env.physics: got 'mass' for pendulum; allowed: auto, none, or a comma list of"),
-        (["--env.backend", "physx"], "env.backend: got 'physx'; allowed: mjx, generalized, positional, spring"),
+        (["--env.backend", "physx"], "env.backend: got 'physx'; allowed: auto, mjx, mujoco, generalized, positional, spring"),
         (["--method", "fedprox"], "method: unknown method 'fedprox'"),
         (["--sparse.sparsity", "1.0"], "sparse.sparsity: got 1.0; must be in [0, 1)"),
         (["--sparse.sparsity", "-0.1"], "sparse.sparsity: got -0.1; must be in [0, 1)"),

@@ -265,12 +265,13 @@ def test_bench_counts_updates_and_bytes_per_client(capsys):
 
 def test_bench_envs_writes_one_row_per_task_and_batch(tmp_path):
     out = tmp_path / "envs.json"
-    argv = ["bench-envs", "--tasks", "pendulum,cartpole", "--batches", "2,3", "--steps", "4", "--repeats", "2",
-            "--out", str(out)]
+    argv = ["bench-envs", "--tasks", "pendulum,cartpole,hopper", "--batches", "2,3", "--steps", "4", "--repeats", "2",
+            "--backend", "mujoco", "--out", str(out)]  # MJX's hopper: a minute of compiling; its runs are tested
     assert main(argv) == 0
     rows = json.loads(out.read_text())
-    assert [(r["task"], r["batch"], r["steps"]) for r in rows] == [
-        ("pendulum", 2, 40), ("pendulum", 3, 40), ("cartpole", 2, 40), ("cartpole", 3, 40)]  # classic: 10x steps
+    assert [(r["task"], r["backend"], r["batch"], r["steps"]) for r in rows] == [
+        ("pendulum", "jax", 2, 40), ("pendulum", "jax", 3, 40), ("cartpole", "jax", 2, 40), ("cartpole", "jax", 3, 40),
+        ("hopper", "mujoco", 2, 4), ("hopper", "mujoco", 3, 4)]  # classic: 10x steps
     for r in rows:
         assert r["env_steps_per_s"] == pytest.approx(r["batch"] * r["steps"] / r["median_s"])
         assert r["step_ms"] == pytest.approx(1e3 * r["median_s"] / r["steps"]) and r["compile_s"] > 0

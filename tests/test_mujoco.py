@@ -20,7 +20,7 @@ from experiments.cli import main
 from fdrl_jax.config import TD3Config
 from fdrl_jax.round import make_federation
 from fdrl_jax.strategies import make_strategy
-from tests.helpers import short_episodes, small_config
+from tests.helpers import ROLLOUT_STEPS, rollout_actions, short_episodes, small_config, task_rollout
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -57,39 +57,33 @@ def test_loading_a_task_leaves_the_output_and_working_directory_clean(tmp_path):
 
 
 def test_per_client_physics_changes_dynamics_without_a_retrace():
-    env = DynamicEnv(envs.TASKS["halfcheetah"], spread=0.5, fluctuation=0.0, varied=("mass", "friction"))
-
-    @jax.jit
-    @chex.assert_max_traces(n=1)
-    def step(keys, centres, actions):
-        def body(state, _):
-            state, res = jax.vmap(env.step)(keys, state, actions, centres)
-            return state, res.next_obs
-
-        state, next_obs = jax.lax.scan(body, jax.vmap(env.reset)(keys, centres), length=3)
-        return next_obs[-1], state.params
-
+    """Task-level MJX halfcheetah, the program of test_mujoco_host.py's backend comparison."""
+    traced = []
+    cheetah = envs.TASKS["halfcheetah"]
+    task = dataclasses.replace(cheetah, step=lambda *args: traced.append(1) or cheetah.step(*args))
     keys = jnp.stack([jax.random.key(0)] * 3)  # the same initial state for every client
-    actions = jnp.tile(jnp.linspace(-1, 1, 6), (3, 1))
-    centres = {"mass": jnp.array([1.0, 1.0, 1.4]), "friction": jnp.array([1.0, 1.0, 1.0])}
-    obs, params = step(keys, centres, actions)
-    np.testing.assert_allclose(params["mass"], [1.0, 1.0, 1.4], rtol=1e-6)
-    np.testing.assert_array_equal(obs[0], obs[1])  # same physics, same transition
-    assert np.max(np.abs(obs[2] - obs[0])) > 1e-3  # heavier cheetah moves differently
-    centres2 = {"mass": jnp.array([0.7, 1.2, 1.0]), "friction": jnp.array([0.6, 1.0, 1.5])}
-    obs2, _ = step(keys, centres2, actions)  # new values, same program
-    assert np.max(np.abs(obs2[0] - obs[0])) > 1e-3
+    actions = jnp.broadcast_to(rollout_actions(6)[:, :1], (ROLLOUT_STEPS, 3, 6))  # and the same actions
+    physics = {"mass": np.array([1.0, 1.0, 1.4], np.float32), "friction": np.ones(3, np.float32)}
+    _, (obs, _, _) = task_rollout(task, keys, physics, actions)
+    np.testing.assert_array_equal(obs[:, 0], obs[:, 1])  # same physics, same transitions
+    assert np.max(np.abs(obs[-1, 2] - obs[-1, 0])) > 1e-3  # the heavier cheetah moves differently
+    physics = {"mass": np.array([0.7, 1.2, 1.0], np.float32), "friction": np.array([0.6, 1.0, 1.5], np.float32)}
+    _, (obs2, _, _) = task_rollout(task, keys, physics, actions)  # new values, same program
+    assert np.max(np.abs(obs2[-1, 0] - obs[-1, 0])) > 1e-3
+    assert len(traced) == 1
 
 
-# MJX compiles for 30-60 s per task on 2 cores: hopper (which the other MJX tests use too) runs in the fast
-# tier, the other four in the slow one; every task's step is traced in the fast tier above
-@pytest.mark.parametrize("task", [t if t == "hopper" else pytest.param(t, marks=pytest.mark.slow)
-                                  for t in sorted(SPECS)])
+# MJX compiles for 30-60 s per task on 2 cores: the runs of the five tasks on MJX are the slow tier's. The
+# fast tier runs hopper on MuJoCo C through the same CLI (test_mujoco_host.py; the task code is Brax's on
+# both backends), compiles MJX's halfcheetah step (the per-client physics test and the backend comparison)
+# and traces every task's MJX reset and step (test_declared_sizes_...).
+@pytest.mark.slow
+@pytest.mark.parametrize("task", sorted(SPECS))
 def test_short_run_of_each_mujoco_task(tmp_path, task, monkeypatch):
     short_episodes(monkeypatch, task)  # each task's own 1000 steps: test_declared_sizes_...
-    argv = ["run", "--task", task, "--method", "QAvg", "--clients", "2", "--rounds", "1", "--local-steps", "6",
-            "--td3.hidden", "16", "--td3.batch-size", "4", "--td3.warmup-steps", "3", "--env.obs-noise", "1",
-            "--env.physics", "mass", "--no-progress", "--out", str(tmp_path), "--name", "r"]
+    argv = ["run", "--task", task, "--env.backend", "mjx", "--method", "QAvg", "--clients", "2", "--rounds", "1",
+            "--local-steps", "6", "--td3.hidden", "16", "--td3.batch-size", "4", "--td3.warmup-steps", "3",
+            "--env.obs-noise", "1", "--env.physics", "mass", "--no-progress", "--out", str(tmp_path), "--name", "r"]
     assert main(argv) == 0
     summary = json.loads((tmp_path / "r" / "summary.json").read_text())
     meta = json.loads((tmp_path / "r" / "config.json").read_text())

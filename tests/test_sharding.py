@@ -5,9 +5,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from experiments.cli import main
+from experiments.runner import Cell, run_group
+from tests.helpers import TINY, TINY_ARGV, small_config
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -19,15 +22,12 @@ def _fake_devices(n: int) -> dict:
     return env
 
 
-# Ours+QAvg: averaging, top-k pruning and AM over 2 devices (a real cross-device reduction, 4 clients each)
-# in the fast tier; over 1 (the sharded path, bit-equal), 4 and 8 (down to one client each), and FRD's
-# distillation of a sharded set of clients, in the slow one: each count is a program of its own. The fast
-# tier shards FRD over two processes (test_two_processes_over_loopback_equal_one_process).
-@pytest.mark.parametrize("method,counts", [
-    ("Ours+QAvg", "2"),
-    pytest.param("Ours+QAvg", "1,4,8", marks=pytest.mark.slow),
-    pytest.param("FRD", "1,2,4,8", marks=pytest.mark.slow),
-])
+# Ours+QAvg: averaging, top-k pruning and AM over 1 (the sharded path, bit-equal), 2, 4 and 8 devices (down
+# to one client each), and FRD's distillation of a sharded set of clients: each count a program of its own,
+# in the slow tier. The fast tier compares TINY's QAvg over 2 devices with one device (the sharded resume
+# test below) and shards FRD over two processes (test_two_processes_over_loopback_equal_one_process).
+@pytest.mark.slow
+@pytest.mark.parametrize("method,counts", [("Ours+QAvg", "1,2,4,8"), ("FRD", "1,2,4,8")])
 def test_sharded_over_devices_matches_one_device_for_fedavg_and_distillation(method, counts):
     done = subprocess.run([sys.executable, str(ROOT / "tests" / "sharded_check.py"), counts, method],
                           env=_fake_devices(8), capture_output=True, text=True, timeout=1200)
@@ -49,17 +49,18 @@ def test_clients_must_divide_over_devices(tmp_path, capsys):
             "--out", str(tmp_path)]
     assert main(argv) == 2  # this process has one device: asking for two is the error
     assert "devices: got 2; this job sees 1 device(s)" in capsys.readouterr().err
-    code = ("from experiments.cli import main; import sys; sys.exit(main(['run', '--clients', '3', '--devices', '2', "
-            "'--rounds', '1', '--local-steps', '4', '--method', 'QAvg', '--td3.hidden', '8', '--td3.batch-size', '4', "
-            f"'--td3.warmup-steps', '2', '--no-progress', '--out', {str(tmp_path)!r}]))")
-    done = subprocess.run([sys.executable, "-c", code], env=_fake_devices(2), capture_output=True, text=True,
+    # TINY's 2 clients on 3 devices; the run that follows is the sharded resume test's program
+    code = ("from experiments.cli import main; import sys; sys.exit(main(['run', '--devices', '3', "
+            f"*{TINY_ARGV!r}, '--no-progress', '--out', {str(tmp_path)!r}]))")
+    done = subprocess.run([sys.executable, "-c", code], env=_fake_devices(3), capture_output=True, text=True,
                           timeout=600)
-    assert done.returncode == 2 and "clients: got 3, which does not divide over 2 devices" in done.stderr
+    assert done.returncode == 2 and "clients: got 2, which does not divide over 3 devices" in done.stderr
     assert not any(tmp_path.iterdir())  # nothing was written
-    # without --devices: the most devices that divide 3 clients evenly, here 1 of the 2
-    done = subprocess.run([sys.executable, "-c", code.replace("'--devices', '2', ", "")], env=_fake_devices(2),
+    # without --devices: the most devices that divide 2 clients evenly, here 2 of the 3
+    done = subprocess.run([sys.executable, "-c", code.replace("'--devices', '3', ", "")], env=_fake_devices(3),
                           capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
+    assert json.loads(next(tmp_path.glob("*/summary.json")).read_text())["devices"] == 2
 
 
 def test_bench_times_the_sharded_path_beside_the_unsharded_one(tmp_path):
@@ -92,7 +93,6 @@ def test_multi_host_flags_are_checked(tmp_path, capsys, argv, message):
 def test_two_processes_over_loopback_equal_one_process(tmp_path):
     import socket
 
-    import numpy as np
 
     with socket.socket() as s:
         s.bind(("localhost", 0))
@@ -121,12 +121,10 @@ import json, sys
 import jax
 from experiments import runner
 from experiments.runner import Cell, Interrupted, run_group
-from fdrl_jax.config import TD3Config
-from tests.helpers import small_config
+from tests.helpers import TINY, small_config
 
 out = sys.argv[1]
-config = small_config(method="QAvg", rounds=4, local_steps=5, chunk_rounds=1, seeds=2, clients=2,
-                      td3=TD3Config(hidden=8, batch_size=4, warmup_steps=3))
+config = small_config(**TINY)
 group = [Cell("a", config), Cell("b", config.replace(seed=1))]
 run_group(group, out + "/full", progress=False, devices=2)
 
@@ -154,8 +152,19 @@ print(json.dumps({"equal": [rows(c, "cut") == rows(c, "full") for c in "ab"], "d
 
 
 def test_a_sharded_group_resumes_onto_its_devices_and_equals_the_uninterrupted_run(tmp_path):
+    """Over 2 devices: resumed = uninterrupted, bit for bit; and the same as this 1-device process runs the
+    group (the program of test_experiments.py's resume test), to float32 rounding."""
     done = subprocess.run([sys.executable, "-c", RESUME_SHARDED, str(tmp_path)], env=_fake_devices(2),
                           capture_output=True, text=True, timeout=900, cwd=ROOT)
     assert done.returncode == 0, done.stderr[-3000:]
     result = json.loads(done.stdout.strip().splitlines()[-1])
     assert result == {"equal": [True, True], "devices": [2], "resumed_at": [2, 2]}
+    config = small_config(**TINY)
+    run_group([Cell("a", config), Cell("b", config.replace(seed=1))], tmp_path / "one", progress=False)
+    rows = lambda run, cell: [json.loads(line) for line in (tmp_path / run / cell / "metrics.jsonl").read_text().splitlines()]
+    for cell in "ab":
+        sharded, one = rows("full", cell), rows("one", cell)
+        assert len(sharded) == len(one) == 8  # 4 rounds x 2 seeds
+        for a, b in zip(sharded, one):  # the mean over clients sums in another order once split
+            for k in ("eval_return", "critic_loss", "actor_loss", "q"):
+                np.testing.assert_allclose(a[k], b[k], rtol=1e-5, atol=1e-5, err_msg=k)

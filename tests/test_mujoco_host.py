@@ -1,0 +1,134 @@
+"""The MuJoCo C backend (`--env.backend mujoco`): the same tasks as MJX, physics on the host."""
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+from envs.mujoco import SPECS, brax_env, make_mujoco_task
+from envs.mujoco_host import host_env, host_model
+from experiments.cli import main, run_config
+from experiments.runner import Cell, Interrupted, run_group
+from tests.helpers import PHYSICS, ROLLOUT_STEPS, rollout_actions, short_episodes, task_rollout
+
+FAST = "halfcheetah"  # the task whose MJX program test_mujoco.py's per-client physics test compiles too
+
+
+def test_host_model_is_braxs_model_with_frame_sensors_and_braxs_solver_options():
+    for name in SPECS:
+        model, brax_sys = host_model(name), brax_env(name).sys
+        ref = brax_sys.mj_model
+        for field in dir(ref):
+            theirs = getattr(ref, field)
+            if field.startswith(("_", "name", "sensor")) or not isinstance(theirs, np.ndarray):
+                continue
+            ours = getattr(model, field)
+            if field in ("jnt_range", "actuator_forcerange"):  # Brax writes +-inf where no limit applies
+                limited = ref.jnt_limited if field == "jnt_range" else ref.actuator_forcelimited
+                ours, theirs = ours[limited == 1], theirs[limited == 1]
+            np.testing.assert_array_equal(ours, theirs, err_msg=f"{name}.{field}")
+        assert model.nsensordata == 13 * (ref.nbody - 1), name
+        for option in ("timestep", "solver", "iterations", "ls_iterations", "disableflags"):
+            assert getattr(model.opt, option) == pytest.approx(float(np.asarray(getattr(brax_sys.opt, option))))
+    # Brax runs ant and humanoid on MJX with one Newton iteration; its model file says four
+    assert (host_model("ant").opt.iterations, brax_env("ant").sys.mj_model.opt.iterations) == (1, 4)
+
+
+# The first two steps differ by float32 rounding (MJX) against float64 (C): 1e-4 of each value's scale.
+# Contacts then amplify that rounding, as any two float precisions of one chaotic system: over 20 steps
+# the trajectories stay within 3% of scale. A wrong frame, a kinematics read a substep late or early, or
+# physics scaled differently, moves observations by 0.1 or more in the first step.
+@pytest.mark.parametrize("name", [n if n == FAST else pytest.param(n, marks=pytest.mark.slow) for n in sorted(SPECS)])
+def test_both_backends_step_the_same_trajectory_with_per_client_physics(name):
+    mjx_task, c_task = envs.make_task(name), envs.make_task(name, backend="mujoco")
+    c_task.prepare()
+    keys = jax.random.split(jax.random.key(0), 3)
+    actions = rollout_actions(mjx_task.act_dim)
+    (obs0_a, (obs_a, rew_a, done_a)), (obs0_b, (obs_b, rew_b, done_b)) = (
+        task_rollout(t, keys, PHYSICS, actions) for t in (mjx_task, c_task))
+    np.testing.assert_allclose(obs0_b, obs0_a, rtol=1e-5, atol=1e-5)  # Brax's reset draws, one forward pass
+    np.testing.assert_allclose(obs_b[:2], obs_a[:2], rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(rew_b[:2], rew_a[:2], rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(obs_b, obs_a, rtol=0.03, atol=0.03)
+    np.testing.assert_allclose(rew_b, rew_a, rtol=0.03, atol=0.03)
+    np.testing.assert_array_equal(done_b, done_a)
+    assert obs_a.shape == (ROLLOUT_STEPS, 3, SPECS[name][1])
+
+
+def test_host_step_is_a_pure_function_of_state_action_and_physics():
+    host = host_env("hopper")[1].host
+    n = 4
+    qpos = np.tile(host.model.qpos0, (n, 1)) + np.linspace(0, 0.01, n)[:, None]
+    bits, q, qd, sensors = host.reset(qpos, np.zeros((n, host.model.nv)), np.ones(n), np.ones(n))
+    assert bits.dtype == np.uint32 and bits.shape == (n, 2 * host.nstate) and q.dtype == np.float32
+    ctrl = np.full((n, 3), 0.5, np.float32)
+    heavy = np.array([1.0, 1.0, 1.5, 1.0])
+    first = host.step(bits, ctrl, heavy, np.ones(n))
+    host.step(first[0][::-1].copy(), -ctrl, np.ones(n), np.full(n, 0.7))  # other states, other physics
+    again = host.step(bits, ctrl, heavy, np.ones(n))  # the slots' leftovers do not leak into a call
+    for a, b in zip(first, again):
+        np.testing.assert_array_equal(a, b)
+    state = first[0].view(np.float64)
+    np.testing.assert_array_equal(state[:, 0], 4 * host.model.opt.timestep)  # time: frame skip 4 (Brax)
+    assert np.any(state[:, 1:1 + host.model.nq] != state[:, 1:1 + host.model.nq].astype(np.float32))  # float64
+    assert np.max(np.abs(first[1][2] - first[1][0])) > 1e-4  # the heavier hopper moved differently
+
+
+def test_one_host_call_per_env_step_for_every_run_and_client(monkeypatch):
+    calls = {"reset": [], "step": []}
+    host = host_env("hopper")[1].host
+    for kind in calls:
+        def counted(*args, kind=kind, fn=getattr(host, kind)):
+            calls[kind].append(args[0].shape[0])
+            return fn(*args)
+        monkeypatch.setattr(host, kind, counted)
+    task = make_mujoco_task("hopper", "mujoco")  # fresh inner jits: traced now, with the counting host
+    runs, clients, steps = 2, 3, 5
+    physics = jax.tree.map(lambda x: jnp.broadcast_to(x, (runs, clients)), PHYSICS)
+    keys = jax.random.split(jax.random.key(0), (runs, clients))
+    actions = jnp.zeros((steps, runs, clients, task.act_dim))
+
+    @jax.jit
+    def rollout(keys, physics, actions):
+        per_client = lambda f: jax.vmap(jax.vmap(f))
+        body = lambda s, a: (per_client(task.step)(s, a, physics)[0], None)
+        return jax.lax.scan(body, per_client(task.reset)(keys, physics), actions)[0]
+
+    jax.block_until_ready(rollout(keys, physics, actions))
+    assert calls == {"reset": [runs * clients], "step": [runs * clients] * steps}
+
+
+HOPPER_RUN = ["--task", "hopper", "--env.backend", "mujoco", "--method", "QAvg", "--clients", "2", "--rounds", "2",
+              "--chunk-rounds", "1", "--local-steps", "6", "--td3.hidden", "16", "--td3.batch-size", "4",
+              "--td3.warmup-steps", "3", "--env.obs-noise", "1", "--env.physics", "mass"]
+
+
+@pytest.mark.slow  # hopper's run is the fast tier's, below
+@pytest.mark.parametrize("name", sorted(set(SPECS) - {"hopper"}))
+def test_short_run_of_each_other_task_on_mujoco_c(tmp_path, monkeypatch, name):
+    short_episodes(monkeypatch, name)
+    assert main(["run", *HOPPER_RUN, "--task", name, "--no-progress", "--out", str(tmp_path), "--name", "r"]) == 0
+    assert np.isfinite(json.loads((tmp_path / "r" / "summary.json").read_text())["final_return_mean"])
+
+
+def test_a_hopper_run_on_mujoco_c_resumes_exactly(tmp_path, monkeypatch):
+    """The physics state is in the checkpointed pytree: a run cut after its first round and resumed writes
+    the uninterrupted run's metrics (here, the CLI's) bit for bit."""
+    short_episodes(monkeypatch, "hopper")
+    assert main(["run", *HOPPER_RUN, "--no-progress", "--out", str(tmp_path), "--name", "full"]) == 0
+    meta = json.loads((tmp_path / "full" / "config.json").read_text())
+    assert meta["config"]["env"]["backend"] == "mujoco" and meta["config"]["env"]["physics"] == "mass"
+    assert np.isfinite(json.loads((tmp_path / "full" / "summary.json").read_text())["final_return_mean"])
+    group = [Cell("cut", run_config(HOPPER_RUN))]
+
+    def interrupt(done):
+        if done == 1:
+            raise KeyboardInterrupt
+
+    with pytest.raises(Interrupted):
+        run_group(group, tmp_path, progress=False, on_chunk=interrupt)
+    run_group(group, tmp_path, progress=False, resume=True)
+    rows = lambda run: (tmp_path / run / "metrics.jsonl").read_text()
+    assert rows("cut") == rows("full") and len(rows("full").splitlines()) == 2
