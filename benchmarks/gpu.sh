@@ -59,19 +59,17 @@ xla_ab() {  # xla_ab NAME LIMIT ARGS...: the same fdrl call under each of the th
 }
 want xla && xla_ab xla "${LIMIT_XLA:-100}" bench --task pendulum --clients 5,500 --steps 100 --repeats 3
 # the same on halfcheetah at K = 5, where MJX's solver loops set the step's time
-want xla-mjx && xla_ab xla-mjx "${LIMIT_XLA_MJX:-120}" bench --task halfcheetah --clients 5 --steps 50 --repeats 3
+want xla-mjx && xla_ab xla-mjx "${LIMIT_XLA_MJX:-120}" bench --task halfcheetah --backend mjx --clients 5 --steps 50 --repeats 3
 # kernel by kernel: the critic, actor and AM pieces and the full step at K = 500
 want trace && run trace "${LIMIT_TRACE:-200}" $py benchmarks/trace_pieces.py --clients 500 --out "$out/trace.json"
 # the MJX tasks' env step with every client resetting on every step against the shared reset conditional
 want reset && run reset "${LIMIT_RESET:-200}" $py benchmarks/shared_reset.py --tasks halfcheetah,hopper --batches 5,500
-# halfcheetah (MJX, Brax's solver): the full method at K = 5, 50, 500 beside SB3 on the same task
-want halfcheetah && step halfcheetah "${LIMIT_HALFCHEETAH:-200}" bench --task halfcheetah --clients 5,50,500 --steps 50 --repeats 3 --peer 1
+# halfcheetah (MJX): the full method at K = 5, 50, 500 beside SB3 on the same task
+want halfcheetah && step halfcheetah "${LIMIT_HALFCHEETAH:-200}" bench --task halfcheetah --backend mjx --clients 5,50,500 --steps 50 --repeats 3 --peer 1
 # Pendulum at the largest K, beside plain TD3 and SB3, with the piece-by-piece profile at K = 500
 want pendulum && step pendulum "${LIMIT_PENDULUM:-200}" bench --task pendulum --clients 500,2000 --steps 100 --repeats 3 --plain \
   --peer 1 --pieces 500
-# halfcheetah with the fast solver, one run and a table's 5 seeds batched (the schedule's projection)
-want fast && step halfcheetah-fast "${LIMIT_FAST:-120}" bench --task halfcheetah --solver fast --clients 5 --seeds 1,5 --steps 50 \
-  --repeats 3
+# the MuJoCo tasks on MuJoCo C against MJX: benchmarks/gpu_mujoco.sh
 
 echo "== summary"
 table() { grep -E "│|┃" | sed 's/[│┃]/|/g' | tr -s ' '; }

@@ -10,7 +10,7 @@ from envs.base import Task, TaskUnavailable
 from envs.cartpole import CARTPOLE
 from envs.dynamic import NOISE_MODES, DynamicEnv, EpisodeState, StepResult
 from envs.host import BIPEDALWALKERHARDCORE, LUNARLANDER, HostTask, gymnasium_task
-from envs.mujoco import BACKENDS, HOST_BACKEND, MUJOCO_TASKS, SOLVERS, default_backend, make_mujoco_task
+from envs.mujoco import BACKENDS, HOST_BACKEND, MUJOCO_TASKS, default_backend, make_mujoco_task
 from envs.pendulum import PENDULUM
 
 CLASSIC_TASKS = ("cartpole", "pendulum")
@@ -33,17 +33,16 @@ def task_defaults(name: str) -> tuple[int, int, dict]:
     return t.default_local_steps, t.default_rounds, dict(t.td3_defaults)
 
 
-def make_task(name: str, backend: str = "mjx", solver: str = "brax") -> Task:
+def make_task(name: str, backend: str = "mjx") -> Task:
     """The task called `name`: one of TASKS, or `gym:<gymnasium id>`. `backend` picks the physics engine of
-    the MuJoCo tasks (envs.BACKENDS, or "auto": `resolve_backend` for one environment), `solver` MJX's
-    constraint-solver settings (envs.mujoco.SOLVERS)."""
+    the MuJoCo tasks (envs.BACKENDS, or "auto": `resolve_backend` for one environment)."""
     if name.startswith(GYM_PREFIX):
         return gymnasium_task(name[len(GYM_PREFIX):])
     if name not in TASKS:
         raise ValueError(f"task: unknown task {name!r}; allowed: {', '.join(sorted(TASKS))} or gym:<id>")
     backend = resolve_backend(name, backend)
-    if name in MUJOCO_TASKS and (backend, solver) != ("mjx", "brax"):
-        return make_mujoco_task(name, backend, solver)
+    if name in MUJOCO_TASKS and backend != "mjx":
+        return make_mujoco_task(name, backend)
     return TASKS[name]
 
 
@@ -56,7 +55,7 @@ def resolve_backend(name: str, backend: str, batch: int = 1) -> str:
         return "mjx"  # unused: the task has its own engine
     import jax
 
-    return default_backend(name, batch, jax.default_backend())
+    return default_backend(name, batch, jax.default_backend(), jax.process_count())
 
 
 def make_env(name: str, env_config, batch: int = 1) -> DynamicEnv:
@@ -64,7 +63,7 @@ def make_env(name: str, env_config, batch: int = 1) -> DynamicEnv:
     observation noise (`env_config`: `fdrl_jax.config.EnvConfig`), on the physics engine for `batch`
     environments stepped together (runs x clients). Builds the simulator now, so a missing one raises
     TaskUnavailable before anything is traced."""
-    task = make_task(name, resolve_backend(name, env_config.backend, batch), env_config.solver)
+    task = make_task(name, resolve_backend(name, env_config.backend, batch))
     physics = env_config.physics
     varied = None if physics == "auto" else () if physics == "none" else tuple(p.strip() for p in physics.split(","))
     env = DynamicEnv(task, env_config.spread, env_config.fluctuation, env_config.obs_noise,
@@ -74,5 +73,5 @@ def make_env(name: str, env_config, batch: int = 1) -> DynamicEnv:
 
 
 __all__ = ["Task", "TaskUnavailable", "HostTask", "DynamicEnv", "EpisodeState", "StepResult", "TASKS",
-           "CLASSIC_TASKS", "HOST_TASKS", "MUJOCO_TASKS", "NOISE_MODES", "BACKENDS", "SOLVERS", "make_task", "make_env",
+           "CLASSIC_TASKS", "HOST_TASKS", "MUJOCO_TASKS", "NOISE_MODES", "BACKENDS", "make_task", "make_env",
            "is_known_task", "task_defaults", "resolve_backend", "default_backend", "HOST_BACKEND"]

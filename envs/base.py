@@ -42,6 +42,9 @@ class Task:
     # a reset costs a sizeable share of a step (MJX: a forward pass with its constraint solve), so that a
     # batch of clients is better off skipping it on steps where none of them is done (DynamicEnv.step)
     costly_reset: bool = False
+    # its physics run in host callbacks of the compiled program (MuJoCo C): one process steps every client,
+    # so it runs in one process (on any number of its devices)
+    host_physics: bool = False
 
 
 class TaskUnavailable(RuntimeError):

@@ -25,12 +25,10 @@ from envs.base import Task, TaskUnavailable
 # Brax's physics pipelines, and "mujoco": MuJoCo C on the host (envs.mujoco_host), the same model and task code
 HOST_BACKEND = "mujoco"
 BACKENDS = ("mjx", HOST_BACKEND, "generalized", "positional", "spring")
-# "brax": each task's own solver settings, as Brax ships them. "fast": Newton with 1 iteration and 4
-# line-search iterations on every task, the settings Brax itself uses for ant and humanoid on MJX. The
-# planar tasks' MJCF defaults (4 iterations, up to 50 line-search steps) run as device-side while loops
-# that wait for the slowest client: 5-10x slower per step (BENCHMARKS.md). "fast" changes the contact
-# forces: joint angles stay close, velocities do not (tests/test_mujoco.py). Opt-in, not the paper's.
-SOLVERS = ("brax", "fast")
+# Each task keeps Brax's own solver settings. One Newton iteration on the planar tasks (Brax's setting for
+# ant and humanoid) left their contact solves unconverged: under bang-bang actions halfcheetah's |obs| grew
+# to 188 (28 with Brax's settings) and runs stopped on non-finite losses, so that option is gone; MuJoCo C
+# (`--env.backend mujoco`) is the fast engine at small batches.
 # name -> (Brax name, observation size, action size), as Brax's defaults give them (checked by a test)
 SPECS = {
     "halfcheetah": ("halfcheetah", 17, 6),
@@ -39,26 +37,37 @@ SPECS = {
     "ant": ("ant", 27, 8),
     "humanoid": ("humanoid", 244, 17),
 }
-# "auto": the faster engine for a batch of B environments stepped together (runs x clients). On a CPU, MuJoCo C
-# at every B. On a GPU, MuJoCo C up to the B below and MJX beyond: the crossovers of `fdrl bench-envs
-# --backend mjx,mujoco` (BENCHMARKS.md), ms per step of the whole batch, MJX / C on the host's 16 threads:
-#   task          B=5          B=128        B=2048
-#   (measured rows in BENCHMARKS.md)
-HOST_UP_TO = {"halfcheetah": 1 << 30, "hopper": 1 << 30, "walker2d": 1 << 30, "ant": 64, "humanoid": 16}
+# "auto": the faster engine for a batch of B environments stepped together (runs x clients). On a CPU, MuJoCo
+# C at every B (this project's 2-core CPU, `fdrl bench-envs --backend mujoco,mjx`: hopper 5.4x MJX's steps/s
+# at B = 5 and 18.5x at 256; ant 0.92x at 5, 1.5x at 256). On a GPU, MuJoCo C up to HOST_UP_TO[task] and
+# MJX beyond, from ms per env step of the whole batch measured on 2026-12-19 (MuJoCo C's threaded rollout on
+# 16 host cores, H200 machine; MJX `fdrl bench-envs` on an H100; BENCHMARKS.md):
+#   task          C: B=5   75     500    2048  | MJX: B=5   128    2048
+#   halfcheetah      0.17  0.83   3.41   10.7  |      12.7  21.0   22.6
+#   hopper           0.20  1.02   4.42   16.0  |       7.8  10.7   14.1
+#   walker2d         0.24  1.17   5.84   20.0  |      10.8  15.9   17.1
+#   ant              0.49  1.97   12.6   47.7  |       1.33  1.56   1.98
+#   humanoid         1.02  5.92   11.7   38.6  |       1.83  2.06   3.54
+# The planar tasks cross between B = 500 and 2048 (halfcheetah not at all up to 2048), ant near 40 and
+# humanoid near 10. `benchmarks/gpu_mujoco.sh` re-measures both engines side by side in one run.
+HOST_UP_TO = {"halfcheetah": 2048, "hopper": 1024, "walker2d": 1024, "ant": 32, "humanoid": 8}
 NOMINAL = {"mass": 1.0, "friction": 1.0}
 MUJOCO_TD3 = {"warmup_steps": 10_000}  # TD3's start steps on MuJoCo (Fujimoto et al.): one round here
 
 
-def default_backend(name: str, batch: int, platform: str) -> str:
-    """The faster physics engine for `batch` environments of `name` on JAX platform `platform`."""
+def default_backend(name: str, batch: int, platform: str, processes: int = 1) -> str:
+    """The faster physics engine for `batch` environments of `name` on JAX platform `platform`; MJX for a
+    job of several processes (MuJoCo C steps every client in one)."""
+    if processes > 1:
+        return "mjx"
     if platform == "cpu" or batch <= HOST_UP_TO[name]:
         return HOST_BACKEND
     return "mjx"
 
 
 @functools.cache
-def brax_env(name: str, backend: str = "mjx", solver: str = "brax"):
-    """The Brax environment (cached: one per task, Brax pipeline and solver)."""
+def brax_env(name: str, backend: str = "mjx"):
+    """The Brax environment (cached: one per task and Brax pipeline)."""
     if backend not in BACKENDS or backend == HOST_BACKEND:
         raise ValueError(f"env.backend: got {backend!r}; allowed: {', '.join(BACKENDS)}")
     try:
@@ -67,17 +76,8 @@ def brax_env(name: str, backend: str = "mjx", solver: str = "brax"):
     except ImportError as e:  # pragma: no cover - brax is a dependency
         raise TaskUnavailable(name, "needs Brax and MuJoCo MJX: pip install brax mujoco-mjx") from e
     # built concretely even when first asked for inside a trace: it is cached and outlives that trace
-    if solver not in SOLVERS:
-        raise ValueError(f"env.solver: got {solver!r}; allowed: {', '.join(SOLVERS)}")
     with jax.ensure_compile_time_eval(), _mujoco_warnings_logged():
-        env = envs.get_environment(SPECS[name][0], backend=backend)
-        if solver == "fast" and backend == "mjx":
-            import mujoco
-
-            env.sys = env.sys.tree_replace({
-                "opt.solver": mujoco.mjtSolver.mjSOL_NEWTON, "opt.iterations": 1, "opt.ls_iterations": 4,
-            })
-        return env
+        return envs.get_environment(SPECS[name][0], backend=backend)
 
 
 # What Brax and MuJoCo say while a model is first loaded, none of which a user can act on, goes to this
@@ -136,36 +136,36 @@ def _with_system(env, sys):
 
 
 @contextlib.contextmanager
-def _env_with_physics(name: str, backend: str, solver: str, params):
+def _env_with_physics(name: str, backend: str, params):
     """Brax's environment of the task, its physics those of one client for the calls traced inside."""
     if backend == HOST_BACKEND:
         from envs.mujoco_host import host_env, host_physics_of
 
-        env, pipeline = host_env(name, solver)
+        env, pipeline = host_env(name)
         with _with_system(env, scaled_system(env.sys, params)) as e, host_physics_of(pipeline, params):
             yield e
     else:
-        env = brax_env(name, backend, solver)
+        env = brax_env(name, backend)
         with _with_system(env, scaled_system(env.sys, params)) as e:
             yield e
 
 
-def _prepare(name: str, backend: str, solver: str):
+def _prepare(name: str, backend: str):
     if backend == HOST_BACKEND:
         from envs.mujoco_host import host_env
 
-        return host_env(name, solver)
-    return brax_env(name, backend, solver)
+        return host_env(name)
+    return brax_env(name, backend)
 
 
-def make_mujoco_task(name: str, backend: str = "mjx", solver: str = "brax") -> Task:
+def make_mujoco_task(name: str, backend: str = "mjx") -> Task:
     _, obs_dim, act_dim = SPECS[name]
 
     # Inner jits: JAX traces MJX once per input shape and reuses the jaxpr at every call site (the
     # round calls reset and step in several places), which halves the time spent tracing.
     @jax.jit
     def reset(key, params):
-        with _env_with_physics(name, backend, solver, params) as env:
+        with _env_with_physics(name, backend, params) as env:
             return env.reset(key)
 
     def observe(state, params):
@@ -174,13 +174,13 @@ def make_mujoco_task(name: str, backend: str = "mjx", solver: str = "brax") -> T
 
     @jax.jit
     def step(state, action, params):
-        with _env_with_physics(name, backend, solver, params) as env:
+        with _env_with_physics(name, backend, params) as env:
             new = env.step(state, action)
         # Brax's wrappers keep the episode's bookkeeping in `info`; the bare env's `done` is termination.
         return new, new.reward, new.done > 0
 
     return Task(
-        name=name + ("" if backend == "mjx" else f"-{backend}") + ("" if solver == "brax" else f"-{solver}"),
+        name=name + ("" if backend == "mjx" else f"-{backend}"),
         obs_dim=obs_dim,
         act_dim=act_dim,
         max_action=1.0,
@@ -193,8 +193,9 @@ def make_mujoco_task(name: str, backend: str = "mjx", solver: str = "brax") -> T
         default_local_steps=10_000,  # the paper: communication every 10,000 steps, 100 rounds
         default_rounds=100,
         td3_defaults=MUJOCO_TD3,
-        prepare=lambda: _prepare(name, backend, solver),
+        prepare=lambda: _prepare(name, backend),
         costly_reset=True,
+        host_physics=backend == HOST_BACKEND,
     )
 
 

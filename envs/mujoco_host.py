@@ -50,20 +50,16 @@ def state_spec():
     return mujoco.mjtState.mjSTATE_FULLPHYSICS | mujoco.mjtState.mjSTATE_WARMSTART
 
 
-def host_model(name: str, solver: str = "brax"):
-    """Brax's model of `name` with frame sensors on every body and Brax's solver options for `solver`."""
-    return _host_model(name, solver)
-
-
 @functools.cache
-def _host_model(name: str, solver: str):
+def host_model(name: str):
+    """Brax's model of `name` with frame sensors on every body and the solver options of Brax's MJX task."""
     import mujoco
     from brax.io import mjcf
     from etils import epath
 
     from envs.mujoco import _mujoco_warnings_logged, brax_env
 
-    brax_sys = brax_env(name, "mjx", solver).sys
+    brax_sys = brax_env(name, "mjx").sys
     path = epath.resource_path("brax") / "envs" / "assets" / MODEL_FILES[name]
     with _mujoco_warnings_logged():
         spec = mujoco.MjSpec.from_string(mjcf.fuse_bodies(path.read_text()))
@@ -233,17 +229,13 @@ def host_physics_of(pipeline: HostPipeline, params):
         pipeline.params = old
 
 
-def host_env(name: str, solver: str = "brax"):
-    """A copy of Brax's environment of `name` whose physics pipeline is MuJoCo C on the host, and that
-    pipeline (to set the physics of each call). One per task and solver."""
-    return _host_env(name, solver)
-
-
 @functools.cache
-def _host_env(name: str, solver: str):
+def host_env(name: str):
+    """A copy of Brax's environment of `name` whose physics pipeline is MuJoCo C on the host, and that
+    pipeline (to set the physics of each call). One per task."""
     from envs.mujoco import brax_env
 
-    env = copy.copy(brax_env(name, "mjx", solver))  # shallow: its System is shared, never changed
-    pipeline = HostPipeline(HostPhysics(host_model(name, solver), env._n_frames))
+    env = copy.copy(brax_env(name, "mjx"))  # shallow: its System is shared, never changed
+    pipeline = HostPipeline(HostPhysics(host_model(name), env._n_frames))
     env.pipeline_init, env.pipeline_step = pipeline.init, pipeline.step  # instance attributes shadow Brax's
     return env, pipeline

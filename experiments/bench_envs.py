@@ -59,7 +59,7 @@ def bench_env(task: str, batch: int, steps: int, repeats: int = 5, env_config: E
     keys = itertools.count(1)  # a fresh key per call: the warm-up's 1, then 2, 3, ...
     median, spread = median_spread(timed_calls(lambda: compiled(jax.random.key(next(keys))), repeats))
     return {
-        "task": task, "backend": backend, "solver": env_config.solver,
+        "task": task, "backend": backend,
         "batch": batch,
         "steps": steps,
         "compile_s": compile_s,
@@ -72,7 +72,7 @@ def bench_env(task: str, batch: int, steps: int, repeats: int = 5, env_config: E
 
 
 def main_bench(tasks: list[str], batches: list[int], steps: int, repeats: int, out: str | None,
-               backends: tuple[str, ...] = ("mjx", "mujoco"), solver: str = "brax") -> list[dict]:
+               backends: tuple[str, ...] = ("mjx", "mujoco")) -> list[dict]:
     """Each task at each batch size, the MuJoCo tasks on each of `backends` side by side."""
     from rich.console import Console
     from rich.table import Table
@@ -82,7 +82,7 @@ def main_bench(tasks: list[str], batches: list[int], steps: int, repeats: int, o
     for task in tasks:
         for batch, backend in itertools.product(batches, backends if task in envs.MUJOCO_TASKS else ["auto"]):
             n = steps if task in envs.MUJOCO_TASKS else steps * 10  # classic steps are ~1000x cheaper
-            row = bench_env(task, batch, n, repeats, EnvConfig(backend=backend, solver=solver))
+            row = bench_env(task, batch, n, repeats, EnvConfig(backend=backend))
             rows.append(row)
             console.print(f"{task:>14} {row['backend']:>6} batch {batch:5d}: {row['env_steps_per_s']:12.0f} steps/s  "
                           f"({row['step_ms']:.3f} ms/step, spread {row['spread']:.1%})  compile {row['compile_s']:.1f} s")

@@ -111,8 +111,6 @@ def _parser() -> OneLineParser:
     learner.add_argument("--backend", type=_backends, default="auto",
                          help="comma list of physics engines of the MuJoCo tasks, timed side by side "
                          "(auto, mjx, mujoco, ...; default: auto, the faster for each batch)")
-    learner.add_argument("--solver", choices=["brax", "fast"], default="brax",
-                         help="MJX solver settings of the MuJoCo tasks (envs/mujoco.py: SOLVERS; default: brax)")
     learner.add_argument("--peer", type=_non_negative_int, default=0, metavar="N",
                          help="also time stable-baselines3's TD3, N agents one after another (the bench extra)")
     learner.add_argument("--peer-steps", type=_positive_int, default=1000,
@@ -138,8 +136,6 @@ def _parser() -> OneLineParser:
     bench.add_argument("--backend", type=_backends, default="mjx,mujoco",
                        help="comma list of physics engines of the MuJoCo tasks, timed side by side (default: "
                        "mjx,mujoco; also generalized, positional, spring)")
-    bench.add_argument("--solver", choices=["brax", "fast"], default="brax",
-                       help="MJX solver settings (envs/mujoco.py: SOLVERS; default: brax)")
     bench.add_argument("--out", type=_json_file, default=None, help="JSON file for the rows")
     parser.commands = sub.choices  # main: an unknown flag is reported by its command's parser
     return parser
@@ -277,14 +273,13 @@ def main(argv: list[str] | None = None) -> int:
         from experiments.bench_envs import main_bench
 
         return _bench("fdrl bench-envs", args["out"], (TaskUnavailable,), lambda: main_bench(
-            args["tasks"], args["batches"], args["steps"], args["repeats"], args["out"], args["backend"],
-            args["solver"]))
+            args["tasks"], args["batches"], args["steps"], args["repeats"], args["out"], args["backend"]))
     if command == "bench":
         from fdrl_jax.config import EnvConfig, TD3Config
 
         try:
             config = validate(Config(task=args["task"], method=args["method"],
-                                     env=EnvConfig(backend=args["backend"][0], solver=args["solver"]),
+                                     env=EnvConfig(backend=args["backend"][0]),
                                      td3=TD3Config(hidden=args["hidden"], batch_size=args["batch_size"])))
         except ConfigError as err:
             sys.stderr.write(f"fdrl bench: error: {err}\n")

@@ -280,6 +280,9 @@ def plan_group(group: list[Cell], out_root: str | Path, *, force: bool = False, 
     if host and (devices or 1) > 1:
         raise RunError(f"devices: {config.task} is stepped on the host (gymnasium) and cannot be sharded; "
                        "run it with --devices 1")
+    if env.task.host_physics and jax.process_count() > 1:
+        raise RunError(f"env.backend: {env.task.name} steps every client's physics in one process; a job of "
+                       f"{jax.process_count()} processes runs the MuJoCo tasks with --env.backend mjx")
     n_devices = devices if devices is not None else 1 if host else len(jax.devices())
     if devices is None and n_devices > 1:  # by default, as many devices as divide the clients evenly
         n_devices = max(d for d in range(1, n_devices + 1) if config.clients % d == 0)

@@ -81,7 +81,6 @@ class EnvConfig:
     # physics engine of the MuJoCo tasks: auto (the faster for the run's batch on this platform, envs.mujoco.
     # default_backend) | mjx | mujoco (MuJoCo C on the host) | generalized | positional | spring (Brax's)
     backend: str = "auto"
-    solver: str = "brax"  # MJX solver settings: brax (each task's own) | fast (Newton, 1 iteration, 4 line search)
     eval_episodes: int = 1  # per client per round, deterministic global actor
 
 
@@ -286,7 +285,6 @@ def validate(config: Config) -> Config:
     _check(e.noise_mode == "append" or e.noise_features == 0, "env.noise_features",
            f"got {e.noise_features}; only used with env.noise_mode append")
     _choice(e.backend, "env.backend", ("auto", *envs.BACKENDS))
-    _choice(e.solver, "env.solver", envs.SOLVERS)
     k = config.fedkl
     for name in ("policy_std", "kl_target", "global_target", "beta", "sigma"):
         _check(getattr(k, name) > 0, f"fedkl.{name}", f"got {getattr(k, name)}; must be > 0")

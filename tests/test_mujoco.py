@@ -90,31 +90,6 @@ def test_short_run_of_each_mujoco_task(tmp_path, task, monkeypatch):
     assert np.isfinite(summary["final_return_mean"]) and meta["config"]["env"]["obs_noise"] == 1.0
 
 
-def test_fast_solver_is_brax_ant_setting():
-    fast, exact = brax_env("halfcheetah", "mjx", "fast"), brax_env("halfcheetah")
-    assert (int(fast.sys.opt.iterations), int(fast.sys.opt.ls_iterations)) == (1, 4)
-    assert int(exact.sys.opt.iterations) == 4  # the MJCF's own setting is left alone by default
-    assert envs.make_task("halfcheetah", solver="fast").name == "halfcheetah-fast"
-
-
-@pytest.mark.slow  # two more MJX programs (halfcheetah under each solver): 20-30 s of compiling on 2 cores
-def test_fast_solver_changes_halfcheetah_a_little():
-    fast, exact = brax_env("halfcheetah", "mjx", "fast"), brax_env("halfcheetah")
-
-    @jax.jit
-    def rollout(key):
-        def run(env):
-            step = lambda state, i: (env.step(state, jnp.sin(jnp.arange(6.0) + i)), None)
-            return jax.lax.scan(step, env.reset(key), jnp.arange(5.0))[0].obs
-        return run(fast), run(exact)
-
-    a, b = rollout(jax.random.key(0))
-    # one solver iteration instead of four: joint angles stay within 0.05 rad over five steps, but the
-    # contact forces differ enough that velocities do not (BENCHMARKS.md: an opt-in, not the default)
-    assert np.max(np.abs(a[:8] - b[:8])) < 0.05
-    assert np.max(np.abs(a[8:] - b[8:])) > 0.1
-
-
 # The conditional is DynamicEnv's, for any task with a costly reset: CartPole (whose random-action episodes
 # end every 20 steps or so) marked as one checks it in seconds, hopper's MJX reset in the slow tier.
 @pytest.mark.parametrize("name,varied", [pytest.param("cartpole", ("length",), id="cartpole"),

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 import envs
-from envs.mujoco import SPECS, brax_env, make_mujoco_task
+from envs.mujoco import HOST_UP_TO, SPECS, brax_env, default_backend, make_mujoco_task
 from envs.mujoco_host import host_env, host_model
 from experiments.cli import main, run_config
-from experiments.runner import Cell, Interrupted, run_group
+from experiments.runner import Cell, Interrupted, RunError, run_group
 from tests.helpers import PHYSICS, ROLLOUT_STEPS, rollout_actions, short_episodes, task_rollout
 
 FAST = "halfcheetah"  # the task whose MJX program test_mujoco.py's per-client physics test compiles too
@@ -132,3 +132,19 @@ def test_a_hopper_run_on_mujoco_c_resumes_exactly(tmp_path, monkeypatch):
     run_group(group, tmp_path, progress=False, resume=True)
     rows = lambda run: (tmp_path / run / "metrics.jsonl").read_text()
     assert rows("cut") == rows("full") and len(rows("full").splitlines()) == 2
+
+
+def test_auto_picks_mujoco_c_on_a_cpu_and_by_batch_on_a_gpu_and_mjx_across_processes():
+    assert envs.resolve_backend("hopper", "auto", 2048) == "mujoco"  # this CPU
+    assert envs.resolve_backend("hopper", "mjx", 5) == "mjx" and envs.resolve_backend("pendulum", "auto") == "mjx"
+    for name, up_to in HOST_UP_TO.items():
+        assert default_backend(name, min(up_to, 1 << 20), "gpu") == "mujoco", name
+        assert default_backend(name, up_to + 1, "gpu") == "mjx", name
+        assert default_backend(name, 5, "cpu", processes=2) == "mjx", name  # C steps every client in one process
+
+
+def test_a_job_of_several_processes_does_not_run_mujoco_c(tmp_path, monkeypatch):
+    monkeypatch.setattr(jax, "process_count", lambda: 2)
+    with pytest.raises(RunError, match="steps every client's physics in one process; a job of 2 processes runs"):
+        run_group([Cell("r", run_config(HOPPER_RUN))], tmp_path, progress=False)
+    assert not any(tmp_path.iterdir())
