@@ -1,11 +1,12 @@
-"""The paper's five MuJoCo tasks from Brax, MJX backend by default, behind the `Task` interface.
+"""The paper's five MuJoCo tasks from Brax behind the `Task` interface, on MJX or on MuJoCo C on the host
+(`envs.mujoco_host`; `default_backend` picks the faster for a batch).
 
 The Brax environment is built lazily (loading the model takes a second or two) and only its pure
 `reset`/`step` are used: the time limit (1000 steps), auto-reset and observation noise come from
 `envs.dynamic.DynamicEnv`, termination (unhealthy hopper, walker, ant, humanoid) from Brax.
 
-Per-client physics are scales of the MJX model's JAX fields, applied to the system inside the traced
-step, so clients (a vmapped axis) each get their own dynamics with one compiled program:
+Per-client physics are scales of the MJX model's JAX fields (on MuJoCo C, of each client's model copy),
+applied to the system inside the traced step, so clients (a vmapped axis) each get their own dynamics with one compiled program:
 `mass` scales every body's mass and inertia, `friction` every geom's friction coefficients. Neither
 varies unless asked for (`DynamicEnv(varied=("mass",))`, `fdrl run --env.physics mass,friction`); the
 paper's MuJoCo heterogeneity is observation noise.
@@ -68,8 +69,9 @@ def default_backend(name: str, batch: int, platform: str, processes: int = 1) ->
 @functools.cache
 def brax_env(name: str, backend: str = "mjx"):
     """The Brax environment (cached: one per task and Brax pipeline)."""
-    if backend not in BACKENDS or backend == HOST_BACKEND:
-        raise ValueError(f"env.backend: got {backend!r}; allowed: {', '.join(BACKENDS)}")
+    pipelines = [b for b in BACKENDS if b != HOST_BACKEND]
+    if backend not in pipelines:
+        raise ValueError(f"env.backend: got {backend!r} for a Brax environment; allowed: {', '.join(pipelines)}")
     try:
         with _prints_logged():  # mujoco.mjx prints two lines about its optional warp backend on import
             from brax import envs
@@ -142,12 +144,11 @@ def _env_with_physics(name: str, backend: str, params):
         from envs.mujoco_host import host_env, host_physics_of
 
         env, pipeline = host_env(name)
-        with _with_system(env, scaled_system(env.sys, params)) as e, host_physics_of(pipeline, params):
-            yield e
+        physics = host_physics_of(pipeline, params)
     else:
-        env = brax_env(name, backend)
-        with _with_system(env, scaled_system(env.sys, params)) as e:
-            yield e
+        env, physics = brax_env(name, backend), contextlib.nullcontext()
+    with _with_system(env, scaled_system(env.sys, params)) as e, physics:
+        yield e
 
 
 def _prepare(name: str, backend: str):

@@ -8,9 +8,10 @@ termination) runs unchanged in JAX for both; this backend swaps only its physics
   `vmap_method="broadcast_all"`: under the runs and clients vmaps the host receives every client at once
   and steps them in native threads (`mujoco.mj_step` releases the GIL).
 - **Stateless as seen from JAX.** The float64 physics state (time, qpos, qvel, act and the solver's
-  warm start, `STATE_SPEC`) travels in the JAX state as its raw bits (uint32, twice its length), so the
+  warm start: `state_spec()`) travels in the JAX state as its raw bits (uint32, twice its length), so the
   host step is a pure function of (state, action, per-client physics): checkpoints, exact resume, batched
-  runs and sharding see an ordinary pytree.
+  runs and sharding see an ordinary pytree. Sharded over one process's devices, the call takes every
+  client of the process; a job of several processes runs these tasks on MJX (the runner says so).
 - **The kinematics Brax reads.** After a step, MJX leaves `xpos`, `xquat` and the body velocities from the
   forward pass of the last substep (before its integration), and Brax's rewards and observations read
   them there. The host model carries frame sensors on every body (position, orientation, linear and
@@ -40,7 +41,8 @@ _PER_BODY = 13  # 3 + 4 + 3 + 3 sensor values per body
 # Brax's solver settings live in its System's options, not in its MuJoCo model: they are copied over
 _OPTIONS = ("timestep", "impratio", "tolerance", "ls_tolerance", "integrator", "cone", "jacobian", "solver",
             "iterations", "ls_iterations", "disableflags", "enableflags")
-# below this many clients one thread steps them all: handing work to a pool costs more than it saves
+# below this many clients the calling thread steps them all: a pool's hand-off (tens of µs) would be a large
+# share of a step of a few clients
 THREADED_FROM = 16
 
 
@@ -69,7 +71,7 @@ def host_model(name: str):
                 spec.add_sensor(type=getattr(mujoco.mjtSensor, "mjSENS_" + kind), objtype=mujoco.mjtObj.mjOBJ_XBODY,
                                 objname=body.name)
         model = spec.compile()
-    for field in _OPTIONS:
+    for field in (f for f in _OPTIONS if hasattr(brax_sys.opt, f)):  # MJX versions differ in what they hold
         value = np.asarray(getattr(brax_sys.opt, field))
         setattr(model.opt, field, type(getattr(model.opt, field))(value.item()))
     return model
@@ -169,7 +171,7 @@ class HostPipelineState:
     qd: jax.Array
     x: object  # brax.base.Transform: body frames (pos, rot), world bodies excluded
     xd: object  # brax.base.Motion: body frame velocities (vel, ang)
-    exact: jax.Array  # the float64 physics state (STATE_SPEC) as uint32 bits
+    exact: jax.Array  # the float64 physics state (`state_spec()`) as uint32 bits
 
 
 def _batched(host_fn, cores: tuple[int, ...]):
@@ -187,7 +189,7 @@ def _batched(host_fn, cores: tuple[int, ...]):
 
 class HostPipeline:
     """Brax's `pipeline_init` / `pipeline_step` on `HostPhysics`, for a Brax environment whose task code
-    stays as it is. `physics` is the per-client physics of the call being traced (set by the task)."""
+    stays as it is. `params` holds the per-client physics of the call being traced (`host_physics_of`)."""
 
     def __init__(self, physics: HostPhysics):
         self.host = physics

@@ -26,14 +26,15 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def test_declared_sizes_match_brax_and_each_task_steps_as_declared():
-    """Every task's reset and (noisy, per-client-physics) step traced: shapes only, nothing compiled.
-    One task runs end to end below; the other four run in the slow tier."""
+    """Every task's MJX reset traced for its sizes, and its noisy, per-client-physics step through
+    DynamicEnv on MuJoCo C (the same Brax task code; shapes only, nothing compiled). MJX's step of every
+    task runs in the slow tier (the engine comparison and the short runs)."""
     for name, (_, obs_dim, act_dim) in SPECS.items():
         env = brax_env(name)
         state = jax.eval_shape(env.reset, jax.random.key(0))
         assert (state.obs.shape, env.action_size) == ((obs_dim,), act_dim), name
         assert envs.TASKS[name].max_episode_steps == 1000, name  # the horizon of the paper and of Brax
-        dyn = DynamicEnv(envs.TASKS[name], obs_noise=1.0, varied=("mass",))
+        dyn = DynamicEnv(envs.make_task(name, backend="mujoco"), obs_noise=1.0, varied=("mass",))
         centre = dyn.sample_centre(jax.random.key(1))
         first = jax.eval_shape(dyn.reset, jax.random.key(2), centre)
         _, res = jax.eval_shape(dyn.step, jax.random.key(3), first, jnp.zeros(act_dim), centre)
@@ -75,8 +76,8 @@ def test_per_client_physics_changes_dynamics_without_a_retrace():
 
 # MJX compiles for 30-60 s per task on 2 cores: the runs of the five tasks on MJX are the slow tier's. The
 # fast tier runs hopper on MuJoCo C through the same CLI (test_mujoco_host.py; the task code is Brax's on
-# both backends), compiles MJX's halfcheetah step (the per-client physics test and the backend comparison)
-# and traces every task's MJX reset and step (test_declared_sizes_...).
+# both engines), compiles MJX's halfcheetah step (the per-client physics test and the engine comparison)
+# and traces every task's MJX reset (test_declared_sizes_...).
 @pytest.mark.slow
 @pytest.mark.parametrize("task", sorted(SPECS))
 def test_short_run_of_each_mujoco_task(tmp_path, task, monkeypatch):
