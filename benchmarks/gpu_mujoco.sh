@@ -1,51 +1,72 @@
 #!/usr/bin/env bash
 # The MuJoCo figures of BENCHMARKS.md (MuJoCo C against MJX), from the repository root on a GPU machine:
 #   bash benchmarks/gpu_mujoco.sh PART [OUTDIR]
-# PART: hc (halfcheetah's learner on both engines at K = 5 and 5 x 5 seeds, then its learning curves,
-# QAvg and Ours+QAvg side by side) or rest (halfcheetah at K = 500, the other tasks at K = 5 on both
-# engines, then at K = 500 on MuJoCo C). Each part fits one 10-minute command; each step has its own limit
-# (timeout's SIGTERM lets a run finish its round, save and write it). SMALL=1 shrinks every size, to check
-# the script on a CPU.
+# PART: bench TASK... (Ours+QAvg's client-updates/s at K = 5, 5 x 5 seeds and 500 on both engines; the
+# pieces of a step at K = 5 on MuJoCo C for halfcheetah; a gym:ID task at K = 5 on its host path) or curve LIMIT (halfcheetah, psi = 0, QAvg and
+# Ours+QAvg side by side on the paper's schedule, 5 clients x 100 rounds x 10,000 steps, resumed from
+# runs/curve where an earlier call left it). Each step has its own limit (timeout's SIGTERM lets a run
+# finish its round and checkpoint). SMALL=1 shrinks every size, to check the script on a CPU.
 set -uo pipefail
-part=${1:?part: hc or rest}
-out=${2:-bench-out}
+part=${1:?part: bench TASK... or curve LIMIT}
+shift
+out=${OUT:-bench-out}
 mkdir -p "$out"
 fdrl=${FDRL:-fdrl}
 export PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null || true
-quiet() { grep --line-buffered -v -e "^Failed to import" -e "settotalmass" -e "warnings.warn" -e "UserWarning" -e "Deprecat"; }
+quiet() { grep --line-buffered -v -e "^Failed to import" -e "settotalmass" -e "warnings.warn" -e "UserWarning" \
+  -e "Deprecat" -e "spec.compile" -e "MjSpec"; }
 if [[ -n ${SMALL:-} ]]; then
-  sizes=(--hidden 16 --batch-size 8) steps=5 k1=2 k2=4 seeds=2 round=200 rounds=2
+  sizes=(--hidden 16 --batch-size 8) run_sizes=(--td3.hidden 16 --td3.batch-size 8) steps=5 k1=2 k2=4 seeds=2
+  round=200 rounds=3
 else
-  sizes=() steps=200 k1=5 k2=500 seeds=5 round=10000 rounds=${ROUNDS:-30}
+  sizes=() run_sizes=() steps=${STEPS:-200} k1=5 k2=500 seeds=5 round=10000 rounds=100
 fi
 
-bench() {  # bench NAME LIMIT TASK CLIENTS SEEDS ENGINES: Ours+QAvg's client-updates/s
-  echo "== $1 (limit $2 s)"
-  timeout -k 10 "$2" $fdrl bench --task "$3" --method Ours+QAvg --clients "$4" --seeds "$5" --backend "$6" \
-    --steps "$steps" --repeats 3 "${sizes[@]}" --out "$out/$1.json" 2>&1 | quiet | grep --line-buffered -E "client-updates/s|error|does not fit"
+bench() {  # bench NAME LIMIT TASK CLIENTS SEEDS [ARGS...]: Ours+QAvg's client-updates/s (both engines)
+  local name=$1 limit=$2 task=$3 clients=$4 seeds=$5
+  shift 5
+  echo "== $name (limit $limit s)"
+  timeout -k 10 "$limit" $fdrl bench --task "$task" --method Ours+QAvg --clients "$clients" --seeds "$seeds" \
+    --steps "$steps" --repeats 3 "${sizes[@]}" "$@" --out "$out/$name.json" 2>&1 | quiet \
+    | tee "$out/$name.log" | grep --line-buffered -E "client-updates/s|rror|does not fit"
 }
 
-curve() {  # curve METHOD LIMIT: halfcheetah, psi = 0, 5 clients, the paper's 10,000 steps a round
-  timeout -k 30 "$2" $fdrl run --task halfcheetah --method "$1" --clients "$k1" --rounds "$rounds" \
-    --local-steps "$round" --chunk-rounds 1 --env.backend mujoco --checkpoint-every 1 --no-progress \
-    --out "$out/curve" --name "$1" > "$out/curve-$1.log" 2>&1
+curve() {  # curve METHOD LIMIT: one run of the paper's schedule on MuJoCo C, resumed where it stopped
+  local resume=()
+  [[ -d runs/curve/$1 ]] && resume=(--resume)
+  timeout -k 120 "$2" $fdrl run --task halfcheetah --method "$1" --clients "$k1" --rounds "$rounds" \
+    --local-steps "$round" --chunk-rounds 1 --env.backend mujoco --checkpoint-every 5 --no-progress \
+    "${run_sizes[@]}" "${resume[@]}" --out runs/curve --name "$1" >> "$out/curve-$1.log" 2>&1
   echo "   $1 rc $?"
 }
 
 case $part in
-  hc)
-    bench halfcheetah-small "${LIMIT_BENCH:-200}" halfcheetah "$k1" "1,$seeds" mujoco,mjx
-    echo "== curves (limit ${LIMIT_CURVE:-360} s each, side by side)"
-    curve QAvg "${LIMIT_CURVE:-360}" &
-    curve Ours+QAvg "${LIMIT_CURVE:-360}" &
+  bench)
+    for task in "$@"; do
+      if [[ $task == gym:* ]]; then  # gymnasium's own MuJoCo C, stepped on the host: K = 5 only
+        bench "${task#gym:}" "${LIMIT_SMALL:-240}" "$task" "$k1" 1
+        continue
+      fi
+      extra=(--backend mujoco,mjx)
+      [[ $task == halfcheetah ]] && extra+=(--pieces "$k1")
+      bench "$task-small" "${LIMIT_SMALL:-240}" "$task" "$k1" "1,$seeds" "${extra[@]}"
+      bench "$task-large" "${LIMIT_LARGE:-120}" "$task" "$k2" 1 --backend mujoco,mjx
+    done
+    ;;
+  curve)
+    limit=${1:?curve LIMIT (seconds)}
+    echo "== curves (limit $limit s each, side by side)"
+    export XLA_PYTHON_CLIENT_MEM_FRACTION=0.45  # two processes on one card
+    curve QAvg "$limit" &
+    curve Ours+QAvg "$limit" &
     wait
-    grep -h -E "round|error" "$out"/curve-*.log | quiet
+    grep -h -E "round|rror" "$out"/curve-*.log | quiet | tail -n 40
+    for run in runs/curve/*/; do  # what the report needs, without the checkpoints
+      mkdir -p "$out/curve/$(basename "$run")"
+      find "$run" -maxdepth 2 -type f \( -name "*.json" -o -name "*.jsonl" -o -name "*.csv" \) \
+        -exec cp {} "$out/curve/$(basename "$run")/" \;
+    done
     ;;
-  rest)
-    bench halfcheetah-large "${LIMIT_BENCH:-120}" halfcheetah "$k2" 1 mujoco,mjx
-    for task in hopper walker2d ant humanoid; do bench "$task-small" "${LIMIT_BENCH:-100}" "$task" "$k1" 1 mujoco,mjx; done
-    for task in hopper walker2d ant humanoid; do bench "$task-large" "${LIMIT_BENCH:-45}" "$task" "$k2" 1 mujoco; done
-    ;;
-  *) echo "part: got $part; allowed: hc, rest"; exit 2 ;;
+  *) echo "part: got $part; allowed: bench TASK..., curve LIMIT"; exit 2 ;;
 esac

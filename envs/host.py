@@ -3,8 +3,9 @@
 Box2D has no JAX port, so LunarLanderContinuous and BipedalWalkerHardcore (and any gymnasium id, e.g.
 `HalfCheetah-v5` on CPU MuJoCo) run as ordinary gymnasium environments, one per client, kept in a
 host-side pool. The JAX side holds only a handle (int32) per environment; `jax.experimental.io_callback`
-opens, steps and auto-resets them, so the round stays one compiled call. Under vmap the callback runs
-once per client (sequentially, in client order), each with its own handle, action and parameters.
+opens, steps and auto-resets them, so the round stays one compiled call. Under the runs and clients
+vmaps there is one host call per env step for all of them (`batched_io_callback`), which steps each
+environment in turn, in (run, client) order, with its own handle, action and parameters.
 
 Per-client physical parameters are applied on the host at every episode reset: the parameters of the
 new episode are drawn in JAX (`DynamicEnv`) and passed with every step, the host uses them only when the
@@ -77,6 +78,48 @@ class EnvPool:
             self._envs.clear()
 
 
+def batched_io_callback(host_fn: Callable, shapes, *args):
+    """`io_callback(host_fn, shapes, *args)` that stays one host call under vmap: under any number of
+    vmaps, `host_fn` is called once for every element, with each argument and result carrying one flat
+    leading batch axis (an unbatched argument broadcast to it). io_callback's own vmap rule would loop,
+    one host round trip per element."""
+    return _batched_call(host_fn, shapes, ())(*args)
+
+
+def _batched_call(host_fn: Callable, shapes, batch: tuple[int, ...]):
+    """The callback at vmap depth `len(batch)`: arguments and results with `batch` in front."""
+    out_shapes = jax.tree.map(lambda s: jax.ShapeDtypeStruct(batch + s.shape, s.dtype), shapes)
+
+    def flat_fn(*args):
+        flat = jax.tree.map(lambda a: np.asarray(a).reshape((-1, *np.shape(a)[len(batch):])), args)
+        return jax.tree.map(lambda o, s: np.asarray(o, s.dtype).reshape(s.shape), host_fn(*flat), out_shapes)
+
+    @jax.custom_batching.custom_vmap
+    def call(*args):
+        return jax.experimental.io_callback(flat_fn, out_shapes, *args)
+
+    @call.def_vmap
+    def rule(axis_size, in_batched, *args):
+        spread = lambda a, b: a if b else jnp.broadcast_to(a, (axis_size, *jnp.shape(a)))
+        args = jax.tree.map(spread, list(args), list(in_batched))
+        out = _batched_call(host_fn, shapes, (axis_size, *batch))(*args)
+        return out, jax.tree.map(lambda _: True, out)
+
+    return call
+
+
+def _each(fn: Callable) -> Callable:
+    """`fn` of one environment's arguments, applied to each element of a leading batch axis in turn;
+    the results stacked."""
+
+    def batched(*args):
+        n = len(jax.tree.leaves(args)[0])
+        results = [fn(*jax.tree.map(lambda a, i=i: a[i], args)) for i in range(n)]
+        return tuple(np.stack(r) for r in zip(*results))
+
+    return batched
+
+
 def _seed(key: jax.Array) -> jax.Array:
     return jax.random.randint(key, (), 0, np.iinfo(np.int32).max, dtype=jnp.int32)
 
@@ -84,7 +127,7 @@ def _seed(key: jax.Array) -> jax.Array:
 @dataclass(frozen=True, eq=False)
 class HostTask(Task):
     """A `Task` whose state lives on the host. `reset/observe/step` are unused; `open` and `host_step`
-    (called by `DynamicEnv`) cross to the host through `io_callback`."""
+    (called by `DynamicEnv`) cross to the host through `batched_io_callback`."""
 
     pool: EnvPool | None = None
     host: bool = True
@@ -92,15 +135,14 @@ class HostTask(Task):
     def open(self, key, params, handle=None):
         h = jnp.asarray(-1 if handle is None else handle, jnp.int32)
         shapes = (jax.ShapeDtypeStruct((), jnp.int32), jax.ShapeDtypeStruct((self.obs_dim,), jnp.float32))
-        return jax.experimental.io_callback(self.pool.open, shapes, h, _seed(key), dict(params))
+        return batched_io_callback(_each(self.pool.open), shapes, h, _seed(key), dict(params))
 
     def host_step(self, handle, action, time_up, key, next_params):
         obs = jax.ShapeDtypeStruct((self.obs_dim,), jnp.float32)
         flag = jax.ShapeDtypeStruct((), jnp.bool_)
         shapes = (jax.ShapeDtypeStruct((), jnp.float32), obs, flag, flag, obs)
-        return jax.experimental.io_callback(
-            self.pool.step, shapes, handle, action, time_up, _seed(key), dict(next_params)
-        )
+        return batched_io_callback(_each(self.pool.step), shapes, handle, action, time_up, _seed(key),
+                                   dict(next_params))
 
 
 def _unused(*_):
@@ -240,6 +282,9 @@ def gymnasium_task(env_id: str, **kwargs) -> HostTask:
         probe = gym.make(env_id, **kwargs)
     except gym.error.Error as e:
         raise TaskUnavailable(env_id, f"could not be made by gymnasium: {e}") from e
+    except ImportError as e:  # gymnasium's MuJoCo tasks import imageio, an extra of gymnasium's
+        raise TaskUnavailable(env_id, f"needs the module {e.name!r}: pip install 'fdrl_jax[gym-mujoco]' for "
+                                      "gymnasium's MuJoCo tasks") from e
     space, obs_space = probe.action_space, probe.observation_space
     limit = probe.spec.max_episode_steps or 1000
     probe.close()

@@ -190,8 +190,45 @@ def test_unknown_gymnasium_id_is_a_clear_error(tmp_path, capsys):
     assert not any(tmp_path.iterdir())
 
 
+def test_gymnasium_task_missing_a_module_is_a_clear_error(tmp_path, capsys, monkeypatch):
+    def make(env_id, **kwargs):  # what gymnasium's MuJoCo tasks raise without imageio
+        raise ModuleNotFoundError("No module named 'imageio'", name="imageio")
+
+    monkeypatch.setattr(gym, "make", make)
+    assert main(_tiny_argv(tmp_path, "gym:HalfCheetah-v5")) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "needs the module 'imageio': pip install 'fdrl_jax[gym-mujoco]'" in err, err
+    assert not any(tmp_path.iterdir())
+
+
 def test_paper_communication_periods_are_the_defaults():
     periods = {name: envs.task_defaults(name)[0] for name in envs.TASKS}
     assert periods == {"pendulum": 100, "cartpole": 20, "lunarlander": 300, "bipedalwalkerhardcore": 400,
                        **{m: 10_000 for m in envs.MUJOCO_TASKS}}
     assert all(envs.task_defaults(m)[1] == 100 for m in envs.MUJOCO_TASKS)
+
+
+def test_host_task_makes_one_host_call_per_env_step_for_every_run_and_client(monkeypatch):
+    task = make_task("gym:Pendulum-v1")
+    calls = []  # per host call: which pool function, over how many environments
+    each = envs.host._each
+
+    def counted(fn):
+        batched = each(fn)
+        return lambda *args: calls.append((fn.__name__, len(args[0]))) or batched(*args)
+
+    monkeypatch.setattr(envs.host, "_each", counted)
+    env = DynamicEnv(task)
+    runs, clients, steps = 2, 3, 4
+    per_client = lambda f: jax.vmap(jax.vmap(f))
+    centres = per_client(env.sample_centre)(jax.random.split(jax.random.key(0), (runs, clients)))
+
+    @jax.jit
+    def rollout(keys, step_keys, actions):
+        body = lambda s, xs: (per_client(env.step)(xs[0], s, xs[1], centres)[0], None)
+        return jax.lax.scan(body, per_client(env.reset)(keys, centres), (step_keys, actions))[0]
+
+    state = rollout(jax.random.split(jax.random.key(1), (runs, clients)),
+                    jax.random.split(jax.random.key(2), (steps, runs, clients)), np.zeros((steps, runs, clients, 1)))
+    assert calls == [("open", runs * clients)] + [("step", runs * clients)] * steps
+    assert len(set(np.asarray(state.physics).ravel().tolist())) == runs * clients  # one environment per client
