@@ -91,9 +91,11 @@ def _parser() -> OneLineParser:
     grid.add_argument("--only", type=_patterns, default=None, help="comma list of cell-name patterns")
     grid.add_argument("--report", action="store_true", help="write the report when the grid is done")
     _run_control(grid, "runs/<the grid file's name without .toml>")
-    report = sub.add_parser("report", help="tables (Markdown, CSV) and learning curves of a folder of runs")
-    report.add_argument("folder")
-    report.add_argument("--out", type=_folder, default=None, help="where to write (default: the folder itself)")
+    report = sub.add_parser("report", help="tables (Markdown, CSV), paired comparisons and learning curves of "
+                                           "one or more folders of runs, merged")
+    report.add_argument("folder", nargs="+", help="folders that hold run folders (e.g. the --out of fdrl run)")
+    report.add_argument("--out", type=_folder, default=None,
+                        help="where to write (default: the folder itself; required with several folders)")
     report.add_argument("--iqm", action="store_true", help="add the IQM over seeds with 95%% bootstrap intervals")
     report.add_argument("--no-plots", action="store_true")
     learner = sub.add_parser("bench", help="client-updates/s, compile time and memory of the learner",

@@ -1,10 +1,12 @@
-"""`fdrl report <folder>`: the paper-format table of a folder of finished runs, curves and (optionally) IQMs.
+"""`fdrl report FOLDER...`: the paper-format tables of one or more folders of finished runs, merged, with
+paired comparisons, curves and (optionally) IQMs.
 
 Writes `report.md` (one table per paper table, or one for runs outside the presets: mean ± std over seeds
-of the final return, the paper's value beside it), `report.csv` (one line per run) and one learning-curve
-plot per table and task (`curves-<table>-<task>.png`: mean over seeds with a ± std band). With `iqm`,
-the interquartile mean over seeds and its 95% bootstrap interval (rliable's point estimate; seeds resampled
-with replacement) are added to both files.
+of the final return, the paper's value beside it; then each ST+X, AM+X and Ours+X against X, as
+`experiments/compare.py` computes it), `report.csv` (one line per run), `comparisons.csv` (one line per
+pair) and one learning-curve plot per table and task (`curves-<table>-<task>.png`: mean over seeds with a
+± std band). With `iqm`, the interquartile mean over seeds and its 95% bootstrap interval (rliable's point
+estimate; seeds resampled with replacement) are added to both files.
 """
 from __future__ import annotations
 
@@ -14,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from experiments.compare import Comparison, comparisons, markdown
 from experiments.presets import TITLES
 from experiments.store import RunFolder, per_round_returns
 
@@ -24,6 +27,10 @@ class ReportError(ValueError):
 
 def load_runs(folder: Path) -> tuple[list[dict], list[str]]:
     """(finished runs, names of unfinished ones) under `folder`."""
+    if not folder.is_dir():
+        raise ReportError(f"folder: {folder} is not a directory")
+    if (folder / "config.json").exists():
+        raise ReportError(f"folder: {folder} is one run's folder; pass the folder that holds it ({folder.parent})")
     runs, unfinished = [], []
     for path in sorted(p for p in folder.iterdir() if (p / "config.json").exists()):
         f = RunFolder(path)
@@ -35,12 +42,11 @@ def load_runs(folder: Path) -> tuple[list[dict], list[str]]:
             cell = meta.get("cell") or {"table": None, "row": meta["label"], "column": meta["config"]["task"],
                                         "setting": "", "paper": None}
             runs.append({"name": path.name, "cell": cell, "summary": f.summary(), "folder": f,
-                         "seeds": meta["config"]["seeds"]})
+                         "seeds": meta["config"]["seeds"], "label": meta["label"], "config": meta["config"]})
         except (json.JSONDecodeError, KeyError, TypeError) as err:
             what = f"no field {err}" if isinstance(err, KeyError) else f"{type(err).__name__}: {err}"
             raise ReportError(f"folder: {path} is not a run folder written by fdrl ({what}); move it out of "
                               f"{folder} or delete it") from None
-    runs.sort(key=lambda r: (r["cell"]["table"] or 0, r["cell"].get("index", 0), r["name"]))
     return runs, unfinished
 
 
@@ -90,67 +96,102 @@ def _curves(runs: list[dict], table_key: str, out: Path) -> list[Path]:
     return paths
 
 
-def write_report(folder: str | Path, out: str | Path | None = None, with_iqm: bool = False,
-                 plots: bool = True) -> list[Path]:
-    folder = Path(folder)
-    if not folder.is_dir():
-        raise ReportError(f"folder: {folder} is not a directory")
-    runs, unfinished = load_runs(folder)
-    if not runs:
-        raise ReportError(f"folder: no finished run under {folder} (a run is finished once its summary.json exists)")
-    out = Path(out) if out else folder
-    out.mkdir(parents=True, exist_ok=True)
-    for r in runs:
+def merge_runs(folders: list[Path]) -> tuple[list[dict], list[str]]:
+    """The finished runs of several folders as one report, refusing two runs of one cell."""
+    runs, unfinished, seen = [], [], {}
+    for folder in folders:
+        found, late = load_runs(folder)
+        unfinished += [str(folder / name) for name in late] if len(folders) > 1 else late
+        for r in found:
+            cell = (r["cell"]["table"], r["cell"]["row"], r["cell"]["column"])
+            if cell in seen:
+                raise ReportError(f"folder: {seen[cell]} and {r['folder'].path} are both {cell[1]} on {cell[2]}; "
+                                  "a report holds one run per cell: pass only one of them")
+            seen[cell] = r["folder"].path
+            runs.append(r)
+    runs.sort(key=lambda r: (r["cell"]["table"] or 0, r["cell"].get("index", 0), r["name"]))
+    return runs, unfinished
+
+
+def _table_lines(table, members: list[dict], with_iqm: bool) -> list[str]:
+    lines = [f"## {TITLES.get(table, 'Runs')}", ""]
+    columns = list(dict.fromkeys(r["cell"]["column"] for r in members))
+    rows = list(dict.fromkeys(r["cell"]["row"] for r in members))
+    has_paper = any(r["cell"]["paper"] for r in members)
+    header = ["Method"] + [c + part for c in columns for part in ((" (ours)", " (paper)") if has_paper else ("",))]
+    if with_iqm:
+        header += [f"{c} IQM [95% CI]" for c in columns]
+    lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for row in rows:
+        cells = {r["cell"]["column"]: r for r in members if r["cell"]["row"] == row}
+        text = [row]
+        for c in columns:
+            r = cells.get(c)
+            text.append(_fmt(r["summary"]["final_return_mean"], r["summary"]["final_return_std"]) if r else "")
+            if has_paper:
+                text.append(_fmt(*r["cell"]["paper"]) if r and r["cell"]["paper"] else "")
         if with_iqm:
-            seeds = r["summary"]["final_return_seeds"]
-            r["iqm"] = (iqm(seeds), *iqm_interval(seeds))
-    lines, written = [], []
-    tables = dict.fromkeys(r["cell"]["table"] for r in runs)
-    for table in tables:
-        members = [r for r in runs if r["cell"]["table"] == table]
-        key = f"t{table}" if table else "runs"
-        lines += [f"## {TITLES.get(table, 'Runs')}", ""]
-        columns = list(dict.fromkeys(r["cell"]["column"] for r in members))
-        rows = list(dict.fromkeys(r["cell"]["row"] for r in members))
-        has_paper = any(r["cell"]["paper"] for r in members)
-        header = ["Method"] + [c + part for c in columns for part in ((" (ours)", " (paper)") if has_paper else ("",))]
-        if with_iqm:
-            header += [f"{c} IQM [95% CI]" for c in columns]
-        lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-        for row in rows:
-            cells = {r["cell"]["column"]: r for r in members if r["cell"]["row"] == row}
-            text = [row]
-            for c in columns:
-                r = cells.get(c)
-                text.append(_fmt(r["summary"]["final_return_mean"], r["summary"]["final_return_std"]) if r else "")
-                if has_paper:
-                    text.append(_fmt(*r["cell"]["paper"]) if r and r["cell"]["paper"] else "")
-            if with_iqm:
-                text += [f"{cells[c]['iqm'][0]:.2f} [{cells[c]['iqm'][1]:.2f}, {cells[c]['iqm'][2]:.2f}]"
-                         if c in cells else "" for c in columns]
-            lines.append("| " + " | ".join(text) + " |")
-        seeds = sorted({r["seeds"] for r in members})
-        windows = {r["cell"]["column"]: r["summary"].get("final_window", 10) for r in members}
-        window = (str(next(iter(windows.values()))) if len(set(windows.values())) == 1
-                  else " / ".join(f"{w} ({c})" for c, w in windows.items()))
-        lines += ["", f"Final return: mean of the global model's return over the last {window} rounds; "
-                  f"mean ± std over {'/'.join(map(str, seeds))} seeds.", ""]
-        if plots:
-            written += _curves(members, key, out)
-    if unfinished:
-        lines += [f"Unfinished (no summary yet): {', '.join(unfinished)}", ""]
-    md = out / "report.md"
-    md.write_text("\n".join(lines))
+            text += [f"{cells[c]['iqm'][0]:.2f} [{cells[c]['iqm'][1]:.2f}, {cells[c]['iqm'][2]:.2f}]"
+                     if c in cells else "" for c in columns]
+        lines.append("| " + " | ".join(text) + " |")
+    seeds = sorted({r["seeds"] for r in members})
+    windows = {r["cell"]["column"]: r["summary"].get("final_window", 10) for r in members}
+    window = (str(next(iter(windows.values()))) if len(set(windows.values())) == 1
+              else " / ".join(f"{w} ({c})" for c, w in windows.items()))
+    return lines + ["", f"Final return: mean of the global model's return over the last {window} rounds; "
+                    f"mean ± std over {'/'.join(map(str, seeds))} seeds.", ""]
+
+
+def _write_csv(path: Path, runs: list[dict], with_iqm: bool) -> None:
     fields = ["table", "row", "column", "setting", "mean", "std", "seeds", "paper_mean", "paper_std", "rounds",
-              "wall_seconds", "run"] + (["iqm", "iqm_low", "iqm_high"] if with_iqm else [])
-    path_csv = out / "report.csv"
-    with path_csv.open("w", newline="") as f:
+              "wall_seconds", "run", "folder"] + (["iqm", "iqm_low", "iqm_high"] if with_iqm else [])
+    with path.open("w", newline="") as f:
         w = csv.writer(f)
         w.writerow(fields)
         for r in runs:
             c, s = r["cell"], r["summary"]
             paper = c["paper"] or (None, None)
             w.writerow([c["table"], c["row"], c["column"], c["setting"], s["final_return_mean"], s["final_return_std"],
-                        r["seeds"], paper[0], paper[1], s["rounds"], s["wall_seconds"], r["name"]]
+                        r["seeds"], paper[0], paper[1], s["rounds"], s["wall_seconds"], r["name"],
+                        str(r["folder"].path.parent)]
                        + (list(r["iqm"]) if with_iqm else []))
-    return [md, path_csv, *written]
+
+
+def _write_comparisons(path: Path, rows: list[Comparison]) -> None:
+    with path.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(Comparison._fields)
+        w.writerows(rows)
+
+
+def write_report(folders, out: str | Path | None = None, with_iqm: bool = False,
+                 plots: bool = True) -> list[Path]:
+    """Report of one folder of runs, or of several merged into one (then `out` is required)."""
+    folders = [Path(f) for f in ([folders] if isinstance(folders, (str, Path)) else folders)]
+    if len(folders) > 1 and out is None:
+        raise ReportError("out: several folders are merged into one report; name where to write it with --out")
+    runs, unfinished = merge_runs(folders)
+    if not runs:
+        raise ReportError(f"folder: no finished run under {', '.join(map(str, folders))} "
+                          "(a run is finished once its summary.json exists)")
+    out = Path(out) if out else folders[0]
+    out.mkdir(parents=True, exist_ok=True)
+    if with_iqm:
+        for r in runs:
+            seeds = r["summary"]["final_return_seeds"]
+            r["iqm"] = (iqm(seeds), *iqm_interval(seeds))
+    lines, written = [], []
+    for table in dict.fromkeys(r["cell"]["table"] for r in runs):
+        members = [r for r in runs if r["cell"]["table"] == table]
+        lines += _table_lines(table, members, with_iqm)
+        if plots:
+            written += _curves(members, f"t{table}" if table else "runs", out)
+    rows, notes = comparisons(runs)
+    lines += markdown(rows, notes)
+    if unfinished:
+        lines += [f"Unfinished (no summary yet): {', '.join(unfinished)}", ""]
+    md, path_csv, path_cmp = out / "report.md", out / "report.csv", out / "comparisons.csv"
+    md.write_text("\n".join(lines))
+    _write_csv(path_csv, runs, with_iqm)
+    _write_comparisons(path_cmp, rows)
+    return [md, path_csv, path_cmp, *written]
