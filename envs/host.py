@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import threading
+import warnings
 from dataclasses import dataclass
 from typing import Any, Callable, Mapping
 
@@ -279,7 +280,9 @@ def gymnasium_task(env_id: str, **kwargs) -> HostTask:
     without per-client physics (observation noise still applies)."""
     gym = _gymnasium()
     try:
-        probe = gym.make(env_id, **kwargs)
+        with warnings.catch_warnings():  # "out of date" warnings: the error below says which version to use
+            warnings.simplefilter("ignore", DeprecationWarning)
+            probe = gym.make(env_id, **kwargs)
     except gym.error.Error as e:
         raise TaskUnavailable(env_id, f"could not be made by gymnasium: {e}") from e
     except ImportError as e:  # gymnasium's MuJoCo tasks import imageio, an extra of gymnasium's

@@ -15,7 +15,7 @@ import tempfile
 from pathlib import Path
 from typing import Any, Callable
 
-from fdrl_jax.config import Config, ConfigError, validate
+from fdrl_jax.config import INT_LIMIT, Config, ConfigError, validate
 from experiments.args import OneLineParser, add_dataclass_flags, build_dataclass
 from experiments.store import tensorboard_missing
 
@@ -34,33 +34,57 @@ def _run_control(p: argparse.ArgumentParser, out_default: str) -> None:
                    help="compile each program and print its compile time and device memory; run and write nothing")
     p.add_argument("--devices", type=_positive_int, default=None, metavar="N",
                    help="shard the clients over N devices (default: all of them when there are several)")
-    p.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+    p.add_argument("--coordinator", type=_address, default=None, metavar="HOST:PORT",
                    help="multi-host: process 0's address (else JAX_COORDINATOR_ADDRESS, or the cluster's own)")
     p.add_argument("--num-processes", type=_positive_int, default=None, help="multi-host: number of processes")
     p.add_argument("--process-id", type=_non_negative_int, default=None, help="multi-host: this process's index")
+    p.add_argument("--coordinator-timeout", type=_positive_int, default=300, metavar="SECONDS",
+                   help="multi-host: how long a process waits for the coordinator (default: 300)")
 
 
-def _distributed(coordinator: str | None, num_processes: int | None, process_id: int | None) -> None:
+def _distributed(coordinator: str | None, num_processes: int | None, process_id: int | None, timeout_s: int) -> None:
     """jax.distributed.initialize from the flags, else from JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES /
-    JAX_PROCESS_ID; nothing when neither names a coordinator (one process)."""
-    import os
-
-    coordinator = coordinator or os.environ.get("JAX_COORDINATOR_ADDRESS")
+    JAX_PROCESS_ID; nothing when neither names a coordinator (one process). Every value is checked before
+    JAX is asked; a coordinator or peer that does not come within `timeout_s` is one line (rendezvous.py)."""
+    if coordinator is None and "JAX_COORDINATOR_ADDRESS" in os.environ:
+        coordinator = _env("JAX_COORDINATOR_ADDRESS", _address)
     if coordinator is None:
-        if num_processes not in (None, 1):
-            raise ConfigError("coordinator", "--num-processes > 1 needs --coordinator HOST:PORT")
+        if num_processes not in (None, 1) or process_id not in (None, 0):
+            raise ConfigError("coordinator", "--num-processes and --process-id need --coordinator HOST:PORT")
         return
-    env_int = lambda name: int(os.environ[name]) if name in os.environ else None
-    num_processes = num_processes or env_int("JAX_NUM_PROCESSES")
-    process_id = process_id if process_id is not None else env_int("JAX_PROCESS_ID")
+    num_processes = num_processes or _env("JAX_NUM_PROCESSES", _positive_int)
+    process_id = process_id if process_id is not None else _env("JAX_PROCESS_ID", _non_negative_int)
     if num_processes is None or process_id is None:
         raise ConfigError("coordinator", "needs --num-processes and --process-id (or JAX_NUM_PROCESSES, JAX_PROCESS_ID)")
     if not 0 <= process_id < num_processes:
         raise ConfigError("process_id", f"got {process_id}; must be in [0, {num_processes})")
+    from experiments.rendezvous import RendezvousError, meet
+
+    try:
+        meet(coordinator, num_processes, process_id, timeout_s)
+    except RendezvousError as err:
+        raise ConfigError("coordinator", str(err)) from None
     import jax
 
     jax.config.update("jax_cpu_collectives_implementation", "gloo")  # CPU backend only: collectives across processes
-    jax.distributed.initialize(coordinator, num_processes, process_id)
+    jax.distributed.initialize(coordinator, num_processes, process_id, initialization_timeout=timeout_s)
+
+
+def _env(name: str, parse: Callable[[str], Any]) -> Any:
+    """An environment variable, read as a flag of the same meaning would be; None when unset."""
+    if name not in os.environ:
+        return None
+    try:
+        return parse(os.environ[name])
+    except argparse.ArgumentTypeError as err:
+        raise ConfigError(name, str(err)) from None
+
+
+def _address(text: str) -> str:
+    host, colon, port = text.strip().rpartition(":")
+    if not colon or not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+        raise argparse.ArgumentTypeError(f"got {text!r}; expected HOST:PORT with a port in 1..65535")
+    return text.strip()
 
 
 def _parser() -> OneLineParser:
@@ -83,7 +107,7 @@ def _parser() -> OneLineParser:
     table.add_argument("--scale", type=float, default=1.0, help="multiply rounds and warm-up by this, in (0, 1]")
     table.add_argument("--only", type=_patterns, default=None,
                        help="comma list of cell-name patterns (substring or glob), e.g. pendulum,*ours+sccd*")
-    table.add_argument("--seeds", type=int, default=5, help="seeds per cell (default: 5)")
+    table.add_argument("--seeds", type=_positive_int, default=5, help="seeds per cell (default: 5)")
     table.add_argument("--report", action="store_true", help="write the report when the table is done")
     _run_control(table, "runs/tableN")
     grid = sub.add_parser("grid", help="run the cells of a TOML grid file", description="See experiments/grid.py.")
@@ -180,7 +204,10 @@ def _backends(text: str) -> list[str]:
 
 
 def _patterns(text: str) -> list[str]:
-    return [t.strip() for t in text.split(",") if t.strip()]
+    patterns = [t.strip() for t in text.split(",") if t.strip()]
+    if not patterns:
+        raise argparse.ArgumentTypeError(f"expected a comma list of cell-name patterns, got {text!r}")
+    return patterns
 
 
 def _folder(text: str) -> str:
@@ -196,10 +223,13 @@ def _folder(text: str) -> str:
 
 
 def _json_file(text: str) -> str:
-    """A file to (over)write, in a folder that exists: the rows are written after each measurement."""
+    """A new file, in a folder that exists: the rows are written after each measurement, and a file that
+    this command did not create is never replaced."""
     path = Path(text)
     if path.is_dir():
         raise argparse.ArgumentTypeError(f"{text!r} is a folder; expected a file name such as rows.json")
+    if path.exists() or path.is_symlink():
+        raise argparse.ArgumentTypeError(f"{text!r} exists; name a new file (nothing is replaced)")
     parent = path.parent
     if not parent.is_dir():
         raise argparse.ArgumentTypeError(f"{text!r}: folder {parent} does not exist")
@@ -220,36 +250,35 @@ def _writable(folder: Path) -> bool:
     return True
 
 
-def _non_negative_int(text: str) -> int:
+def _integer(text: str, low: int) -> int:
+    """An integer in [low, 2**31): larger counts overflow on the device."""
     try:
         value = int(text)
     except ValueError:
-        value = -1
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}")
+        value = None
+    if value is None or not low <= value < INT_LIMIT:
+        raise argparse.ArgumentTypeError(f"expected an integer in [{low}, 2**31), got {text!r}")
     return value
+
+
+def _non_negative_int(text: str) -> int:
+    return _integer(text, 0)
 
 
 def _positive_int(text: str) -> int:
-    value = _non_negative_int(text) if text.strip().lstrip("-").isdigit() else -1
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
-    return value
+    return _integer(text, 1)
 
 
 def _positive_ints(text: str) -> list[int]:
     try:
-        values = [int(t) for t in text.split(",")]
-    except ValueError:
-        values = []
-    if not values or min(values) < 1:
-        raise argparse.ArgumentTypeError(f"expected positive integers separated by commas, got {text!r}")
-    return values
+        return [_positive_int(t) for t in text.split(",")]
+    except argparse.ArgumentTypeError:
+        raise argparse.ArgumentTypeError(f"expected integers in [1, 2**31) separated by commas, got {text!r}") from None
 
 
 # the flags of `fdrl run`, `table` and `grid` that say how to run, not what
 _CONTROL = ("no_progress", "force", "resume", "checkpoint_every", "tensorboard", "devices", "coordinator",
-            "num_processes", "process_id", "compile_only")
+            "num_processes", "process_id", "coordinator_timeout", "compile_only")
 
 
 def run_config(argv: list[str]) -> Config:
@@ -261,6 +290,27 @@ def run_config(argv: list[str]) -> Config:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """`fdrl ARGV`: the exit status. A device out of memory anywhere (also while JAX starts, as when several
+    processes preallocate one GPU) is one line; the places that know what to change say more first."""
+    try:
+        return _main(argv)
+    except Exception as err:
+        if not _is_out_of_memory(err):
+            raise
+        command = next((a for a in (argv if argv is not None else sys.argv[1:]) if not a.startswith("-")), "")
+        why = str(err).strip().splitlines()[0][:200] if str(err).strip() else type(err).__name__
+        sys.stderr.write(f"fdrl {command}: error: the device ran out of memory ({why}); with several processes "
+                         "on one GPU, set XLA_PYTHON_CLIENT_MEM_FRACTION to less than 1/N each, or "
+                         "XLA_PYTHON_CLIENT_PREALLOCATE=false\n")
+        return 2
+
+
+def _is_out_of_memory(err: Exception) -> bool:
+    text = str(err)
+    return isinstance(err, MemoryError) or "RESOURCE_EXHAUSTED" in text or "out of memory" in text.lower()
+
+
+def _main(argv: list[str] | None) -> int:
     parser = _parser()
     namespace, unknown = parser.parse_known_args(argv)
     args = vars(namespace)
@@ -307,7 +357,7 @@ def main(argv: list[str] | None = None) -> int:
         elif command == "table":
             from experiments.presets import table_cells
 
-            cells = table_cells(args["number"], scale=args["scale"], seeds=_seeds(args["seeds"]), only=args["only"])
+            cells = table_cells(args["number"], scale=args["scale"], seeds=args["seeds"], only=args["only"])
             out = out or f"runs/table{args['number']}"
         else:
             from experiments.grid import load_grid
@@ -335,7 +385,8 @@ def main(argv: list[str] | None = None) -> int:
               checkpoint_every=control["checkpoint_every"], tensorboard=control["tensorboard"],
               devices=control["devices"])
     try:
-        _distributed(control["coordinator"], control["num_processes"], control["process_id"])
+        _distributed(control["coordinator"], control["num_processes"], control["process_id"],
+                     control["coordinator_timeout"])
         if control["compile_only"]:
             _, errors = compile_groups(cells or [Cell(name or "run", config)], control["devices"])
             return max((e.code for e in errors), default=0)
@@ -381,12 +432,6 @@ def _bench(prog: str, out: str | None, refused: tuple[type[Exception], ...], mea
         sys.stderr.write(f"{prog}: error: {_os_error(err)}{kept}\n")
         return 2
     return 0
-
-
-def _seeds(n: int) -> int:
-    if n < 1:
-        raise ConfigError("seeds", f"got {n}; must be an integer >= 1")
-    return n
 
 
 def _report(folder, out, iqm, plots) -> int:

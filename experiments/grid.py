@@ -78,11 +78,17 @@ def load_grid(path: str | Path) -> list[Cell]:
         doc = tomllib.loads(path.read_text())
     except OSError as err:
         raise ConfigError("grid", f"cannot read {path}: {err.strerror}") from err
+    except UnicodeDecodeError:
+        raise ConfigError("grid", f"{path} is not UTF-8 text; a grid file is TOML") from None
     except tomllib.TOMLDecodeError as err:
         raise ConfigError("grid", f"{path} is not valid TOML: {err}") from err
     unknown = set(doc) - {"name", "base", "grid"}
     if unknown:
         raise ConfigError(f"grid.{sorted(unknown)[0]}", "unknown top-level key; allowed: name, base, grid")
+    for key, kind in (("base", dict), ("grid", dict), ("name", str)):
+        if key in doc and not isinstance(doc[key], kind):
+            what = "a table ([" + key + "])" if kind is dict else "a string"
+            raise ConfigError(key, f"got {doc[key]!r}; expected {what}")
     base = Config()
     for key, value in doc.get("base", {}).items():
         base = set_field(base, key, value)

@@ -13,6 +13,7 @@ from __future__ import annotations
 import csv
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -26,7 +27,8 @@ class ReportError(ValueError):
 
 
 def load_runs(folder: Path) -> tuple[list[dict], list[str]]:
-    """(finished runs, names of unfinished ones) under `folder`."""
+    """(finished runs, names of unfinished ones) under `folder`; a run folder that fdrl did not write as it
+    reads (a damaged or hand-edited file) is refused by name, before anything is written."""
     if not folder.is_dir():
         raise ReportError(f"folder: {folder} is not a directory")
     if (folder / "config.json").exists():
@@ -35,19 +37,80 @@ def load_runs(folder: Path) -> tuple[list[dict], list[str]]:
     for path in sorted(p for p in folder.iterdir() if (p / "config.json").exists()):
         f = RunFolder(path)
         try:
-            meta = json.loads((path / "config.json").read_text())
+            meta = _read_json(path / "config.json")
             if not f.summary_path.exists():
                 unfinished.append(path.name)
                 continue
-            cell = meta.get("cell") or {"table": None, "row": meta["label"], "column": meta["config"]["task"],
-                                        "setting": "", "paper": None}
-            runs.append({"name": path.name, "cell": cell, "summary": f.summary(), "folder": f,
-                         "seeds": meta["config"]["seeds"], "label": meta["label"], "config": meta["config"]})
-        except (json.JSONDecodeError, KeyError, TypeError) as err:
-            what = f"no field {err}" if isinstance(err, KeyError) else f"{type(err).__name__}: {err}"
-            raise ReportError(f"folder: {path} is not a run folder written by fdrl ({what}); move it out of "
+            runs.append(_checked_run(f, meta, _read_json(f.summary_path)))
+        except _Damaged as err:
+            raise ReportError(f"folder: {path} is not a run folder written by fdrl ({err}); move it out of "
                               f"{folder} or delete it") from None
     return runs, unfinished
+
+
+class _Damaged(Exception):
+    pass
+
+
+def _read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as err:  # ValueError: bad JSON or bytes that are not UTF-8
+        raise _Damaged(f"{path.name}: {type(err).__name__}: {err}") from None
+
+
+def _need(ok: bool, where: str, what: str) -> None:
+    if not ok:
+        raise _Damaged(f"{where}: expected {what}")
+
+
+def _number(x: Any) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def _checked_run(f: RunFolder, meta: Any, summary: Any) -> dict:
+    """The report's view of one finished run, each field it reads checked for its type."""
+    _need(isinstance(meta, dict) and isinstance(meta.get("config"), dict), "config.json", "an object with a config")
+    config, label = meta["config"], meta.get("label")
+    seeds, task = config.get("seeds"), config.get("task")
+    _need(isinstance(label, str), "config.json label", "a string")
+    _need(isinstance(task, str) and isinstance(seeds, int) and seeds >= 1, "config.json config",
+          "a task (string) and seeds (integer >= 1)")
+    cell = meta.get("cell") or {"table": None, "row": label, "column": task, "setting": "", "paper": None}
+    _need(isinstance(cell, dict) and all(isinstance(cell.get(k), str) for k in ("row", "column", "setting"))
+          and (cell.get("table") is None or isinstance(cell["table"], int))
+          and (cell.get("paper") is None or isinstance(cell["paper"], list) and all(map(_number, cell["paper"]))),
+          "config.json cell", "table (integer or null), row, column, setting (strings), paper (numbers or null)")
+    _need(isinstance(summary, dict) and all(_number(summary.get(k)) for k in
+                                            ("final_return_mean", "final_return_std", "rounds", "wall_seconds")),
+          "summary.json", "numbers final_return_mean, final_return_std, rounds and wall_seconds")
+    finals = summary.get("final_return_seeds")
+    _need(isinstance(finals, list) and len(finals) == seeds and all(map(_number, finals)),
+          "summary.json final_return_seeds", f"a list of {seeds} numbers (one per seed)")
+    return {"name": f.path.name, "cell": cell, "summary": summary, "folder": f, "seeds": seeds, "label": label,
+            "config": config, "rows": _checked_rows(f, seeds)}
+
+
+def _checked_rows(f: RunFolder, seeds: int) -> list[dict]:
+    try:
+        lines = f.metrics_path.read_text().splitlines() if f.metrics_path.exists() else []
+    except (OSError, ValueError) as err:
+        raise _Damaged(f"metrics.jsonl: {type(err).__name__}: {err}") from None
+    rows = []
+    for i, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+        except ValueError:
+            row = None
+        _need(isinstance(row, dict) and isinstance(row.get("round"), int) and row["round"] >= 0
+              and isinstance(row.get("seed"), int) and 0 <= row["seed"] < seeds and _number(row.get("eval_return")),
+              f"metrics.jsonl line {i}", f"an object with round (integer >= 0), seed (in 0..{seeds - 1}) and "
+              "eval_return (a number)")
+        rows.append(row)
+    _need(bool(rows), "metrics.jsonl", "one row per round and seed (a finished run has them)")
+    return rows
 
 
 def iqm(values) -> float:
@@ -78,7 +141,7 @@ def _curves(runs: list[dict], table_key: str, out: Path) -> list[Path]:
     for column in dict.fromkeys(r["cell"]["column"] for r in runs):
         fig, ax = plt.subplots(figsize=(7, 4.2))
         for r in (r for r in runs if r["cell"]["column"] == column):
-            curve = np.stack(per_round_returns(r["folder"].rows(), r["seeds"]))  # (rounds, seeds)
+            curve = np.stack(per_round_returns(r["rows"], r["seeds"]))  # (rounds, seeds)
             x = np.arange(1, len(curve) + 1)
             mean, std = curve.mean(1), curve.std(1)
             ax.plot(x, mean, label=r["cell"]["row"], lw=1.4)

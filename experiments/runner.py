@@ -38,7 +38,7 @@ from fdrl_jax.config import Config, buffer_capacity, local_steps, validate
 from fdrl_jax.replay import replay_bytes
 from fdrl_jax.round import make_chunk_fn, make_federation
 from fdrl_jax.strategies import make_strategy
-from experiments.checkpoint import Checkpoints
+from experiments.checkpoint import Checkpoints, saved_rounds
 from experiments.memory import device_memory_limit, on_out_of_memory, over_device_limit, program_bytes
 from experiments.record import CellRecord
 from experiments.store import RunFolder, safe_name, tensorboard_missing
@@ -231,19 +231,41 @@ def split_to_fit(plan: Plan, budget: int) -> list[list[Cell]]:
     for (cell, _), n in zip(plan.todo, runs):
         need = n * per_run
         if need > budget:
-            t = cell.config.td3
-            capacity = buffer_capacity(cell.config)
-            raise RunError(
-                f"{cell.name}: its {n} run(s) x {cell.config.clients} clients need {need / 1e9:.1f} GB of round "
-                f"state (replay buffers of {capacity:,} transitions in {t.buffer_dtype}), more than the "
-                f"{budget / 1e9:.1f} GB this device can hold; lower --td3.buffer-size, use --td3.buffer-dtype "
-                "bfloat16, run fewer --seeds, or shard the clients over more devices (--devices)")
+            raise RunError(_does_not_fit(cell, n, need, budget, tree_bytes(plan.abstract.clients.buffer) / plan.state_bytes))
         if groups[-1] and used + need > budget:
             groups.append([])
             used = 0.0
         groups[-1].append(cell)
         used += need
     return groups
+
+
+def _does_not_fit(cell: Cell, runs: int, need: float, budget: int, buffer_share: float) -> str:
+    """Why a cell's round state does not fit, naming what takes most of it and what would make it fit."""
+    config, t = cell.config, cell.config.td3
+    what = f"{runs} run(s) x {config.clients} clients need {need / 1e9:.1f} GB of round state"
+    if buffer_share >= 0.5:
+        why = (f"{buffer_share:.0%} of it replay buffers of {buffer_capacity(config):,} transitions in {t.buffer_dtype}",
+               "lower --td3.buffer-size, use --td3.buffer-dtype bfloat16")
+    else:
+        why = (f"{1 - buffer_share:.0%} of it networks of width {t.hidden} and their optimizer states",
+               "lower --td3.hidden")
+    return (f"{cell.name}: its {what} ({why[0]}), more than the {budget / 1e9:.1f} GB this device can hold; "
+            f"{why[1]}, run fewer --seeds or --clients, or shard the clients over more devices (--devices)")
+
+
+def _check_resumable(folders: list[RunFolder]) -> None:
+    """--resume continues from a checkpoint or refuses, before anything is written: a started run with no
+    checkpoint would otherwise lose its recorded rounds to a fresh start."""
+    started = [f for f in folders if f.started()]
+    for f in started:
+        if not saved_rounds(f.checkpoint_path):
+            raise RunError(f"--resume: {f.path} has rounds recorded but no checkpoint to continue from (it ran "
+                           "without --checkpoint-every); --force starts it over, deleting them")
+    if started and len(started) < len(folders):
+        fresh = next(f for f in folders if not f.started())
+        raise RunError(f"--resume: {started[0].path} has started and {fresh.path} has not, and they run as one "
+                       "program; resume the started cells alone (--only) and then run the others")
 
 
 def plan_group(group: list[Cell], out_root: str | Path, *, force: bool = False, resume: bool = False,
@@ -267,6 +289,8 @@ def plan_group(group: list[Cell], out_root: str | Path, *, force: bool = False, 
                            "another output folder")
         if f.started() and not resume:
             raise RunError(f"{f.path} holds an unfinished run; pass --resume to continue it or --force to start over")
+    if resume and not force:
+        _check_resumable([f for _, f in todo])
 
     config = todo[0][0].config
     batch = config.clients * sum(c.config.seeds for c, _ in todo)  # environments stepped together
@@ -391,8 +415,6 @@ def _initial_state(plan: Plan, checkpoints: list[Checkpoints], resume: bool, con
         start, state = _restore_newest_readable(plan, checkpoints, seeds, sorted(common, reverse=True), names, console)
         console.print(f"resuming {names} at round {start + 1}")
         return start, state
-    if resume and any(f.started() for _, f in plan.todo):
-        console.print("[yellow]--resume: no checkpoint found; starting over[/]")
     return 0, plan.init(*plan.init_args)
 
 
@@ -656,10 +678,22 @@ def compile_groups(cells: list[Cell], devices: int | None = None,
     return rows, errors
 
 
+def _check_named_run(root: Path, name: str | None) -> None:
+    """--resume of `fdrl run` continues a run that exists: a mistyped name must not start a new one."""
+    if name is None:
+        raise RunError("--resume needs --name, the run folder to continue")
+    if not (root / safe_name(name)).is_dir():
+        runs = sorted(p.name for p in root.iterdir() if p.is_dir()) if root.is_dir() else []
+        listed = f"; the runs there: {', '.join(runs[:10])}{' ...' if len(runs) > 10 else ''}" if runs else ""
+        raise RunError(f"--resume: no run named {name!r} in {root}{listed}")
+
+
 def run(config: Config, out_root: str | Path = "runs", name: str | None = None, console: Console | None = None,
         progress: bool = True, **kw) -> dict:
     """Validate and run one configuration (all seeds batched) into `out_root/name`; returns its summary."""
     config = validate(config)
+    if kw.get("resume") and not kw.get("force"):
+        _check_named_run(Path(out_root), name)
     name = name or f"{time.strftime('%Y%m%d-%H%M%S')}-{config.label.lower()}-{config.task}"
     if not (kw.get("resume") or kw.get("force")):  # never overwrite another run: take the next free name
         root, i, base = Path(out_root), 1, name

@@ -38,10 +38,16 @@ def tensorboard_missing() -> str | None:
 
 
 def safe_name(name: str) -> str:
-    """A run's folder name: one path component, not hidden. Leading dots become underscores too, so that
-    `--name ..` cannot write into the folder above the runs."""
-    name = re.sub(r"[^A-Za-z0-9._+-]", "_", name)
-    return "_" * (len(name) - len(name.lstrip("."))) + name.lstrip(".")
+    """A run's folder name: one path component, not hidden, and distinct names never share a folder.
+    Letters (any script), digits and `._+-` are kept; every other character, `%` itself and leading dots
+    are percent-encoded (UTF-8), so that `--name ..` cannot write into the folder above the runs."""
+    body = name.lstrip(".")
+    head = "%2E" * (len(name) - len(body))
+    return head + "".join(c if c.isalnum() or c in "._+-" else _percent(c) for c in body)
+
+
+def _percent(c: str) -> str:
+    return "".join(f"%{b:02X}" for b in c.encode("utf-8", "surrogatepass"))
 
 
 def final_return(per_round: np.ndarray) -> np.ndarray:

@@ -220,11 +220,27 @@ def _check_finite(obj: Any, prefix: str = "") -> None:
             _check(math.isfinite(value), prefix + f.name, f"got {value}; must be a finite number")
 
 
+INT_LIMIT = 2**31  # counts are int32 on the device (JAX without x64)
+SEED_LIMIT = 2**32  # jax.random.key keeps a seed's low 32 bits: 2**32 would be seed 0 again
+
+
+def _check_ints(obj: Any, prefix: str = "") -> None:
+    """Every integer field below INT_LIMIT (larger ones overflow on the device or in C)."""
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        if dataclasses.is_dataclass(value):
+            _check_ints(value, f"{prefix}{f.name}.")
+        elif isinstance(value, int) and not isinstance(value, bool) and f.name != "seed":
+            _check(value < INT_LIMIT, prefix + f.name, f"got {value}; must be < 2**31 = {INT_LIMIT}")
+
+
 def validate(config: Config) -> Config:
     """Check every field; return the config with the method label normalised."""
     import envs  # local: envs imports nothing from here
 
     _check_finite(config)
+    _check_ints(config)
+    _check(0 <= config.seed < SEED_LIMIT, "seed", f"got {config.seed}; must be an integer in [0, 2**32)")
     _check(envs.is_known_task(config.task), "task",
            f"unknown task {config.task!r}; allowed: {', '.join(sorted(envs.TASKS))}, or gym:<gymnasium id>")
     _, default_rounds, task_td3 = envs.task_defaults(config.task)
@@ -248,8 +264,11 @@ def validate(config: Config) -> Config:
     _check(config.chunk_rounds >= 1, "chunk_rounds", f"got {config.chunk_rounds}; must be an integer >= 1")
     if config.local_steps is not None:
         _check(config.local_steps >= 1, "local_steps", f"got {config.local_steps}; must be an integer >= 1")
+    _check(config.rounds * local_steps(config) < INT_LIMIT, "rounds",
+           f"got {config.rounds} rounds x {local_steps(config)} local steps; a client's env steps must be < 2**31")
     t = config.td3
-    _check(t.hidden >= 1, "td3.hidden", f"got {t.hidden}; must be an integer >= 1")
+    _check(1 <= t.hidden and t.hidden**2 < INT_LIMIT, "td3.hidden",
+           f"got {t.hidden}; must be an integer in [1, 46340] (a layer's hidden x hidden weights are indexed in int32)")
     _check(t.batch_size >= 1, "td3.batch_size", f"got {t.batch_size}; must be an integer >= 1")
     for name in ("actor_lr", "critic_lr"):
         _check(getattr(t, name) > 0, f"td3.{name}", f"got {getattr(t, name)}; must be > 0")

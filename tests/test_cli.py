@@ -47,10 +47,10 @@ def test_bad_arguments_exit_2_with_one_line(tmp_path, capsys, argv, needle):
 @pytest.mark.parametrize(
     "argv,needle",
     [
-        (["--peer", "-1"], "argument --peer: expected an integer >= 0, got '-1'"),
-        (["--repeats", "3,5"], "argument --repeats: expected an integer >= 1, got '3,5'"),  # one value, not a list
-        (["--steps", "0"], "argument --steps: expected an integer >= 1, got '0'"),
-        (["--clients", "5,0"], "argument --clients: expected positive integers separated by commas, got '5,0'"),
+        (["--peer", "-1"], "argument --peer: expected an integer in [0, 2**31), got '-1'"),
+        (["--repeats", "3,5"], "argument --repeats: expected an integer in [1, 2**31), got '3,5'"),  # one value, not a list
+        (["--steps", "0"], "argument --steps: expected an integer in [1, 2**31), got '0'"),
+        (["--clients", "5,0"], "argument --clients: expected integers in [1, 2**31) separated by commas, got '5,0'"),
         (["--out", "."], "argument --out: '.' is a folder; expected a file name such as rows.json"),
         (["--clients", "5", "--pieces", "7"], "fdrl bench: error: pieces: got 7; each must be one of the client counts "
          "timed (5)"),

@@ -105,12 +105,20 @@ def test_resumed_run_equals_the_uninterrupted_one_exactly(tmp_path, monkeypatch,
         assert full[0]["final_return_seeds"] != full[1]["final_return_seeds"]  # the cells' states were not mixed
 
 
-@pytest.mark.parametrize("name,folder", [("ours/pendulum", "ours_pendulum"), ("..", "__"), (".", "_"),
-                                         ("../x", "___x"), (".hidden", "_hidden"), ("a..b", "a..b")])
+@pytest.mark.parametrize("name,folder", [("ours/pendulum", "ours%2Fpendulum"), ("..", "%2E%2E"), (".", "%2E"),
+                                         ("../x", "%2E%2E%2Fx"), (".hidden", "%2Ehidden"), ("a..b", "a..b"),
+                                         ("ä", "ä"), ("a b", "a%20b"), ("50%", "50%25"), ("a_b", "a_b")])
 def test_a_run_name_is_one_visible_folder_under_out(name, folder):
     from experiments.store import safe_name
 
     assert safe_name(name) == folder
+
+
+def test_distinct_run_names_never_share_a_folder():
+    from experiments.store import safe_name
+
+    names = ["ä", "ö", "_", "%", "%25", "a/b", "a_b", "a%2Fb", ".x", "%2Ex", "..", "_.", "a b", "a\tb", "\x00", "\u00e9", "e\u0301"]
+    assert len({safe_name(n) for n in names}) == len(set(names))
 
 
 @pytest.mark.filterwarnings("error::pytest.PytestUnraisableExceptionWarning")  # orbax's stray callbacks: none
@@ -246,7 +254,7 @@ def test_grid_batches_noise_levels_skips_finished_cells_and_reports(tmp_path, ca
     capsys.readouterr()
     assert main(["report", str(out)]) == 2
     err = capsys.readouterr().err
-    assert f"{out / cells[2].name} is not a run folder written by fdrl (JSONDecodeError" in err and err.count("\n") == 1
+    assert f"{out / cells[2].name} is not a run folder written by fdrl (summary.json: JSONDecodeError" in err and err.count("\n") == 1
     assert (out / "report.md").read_text() == report
 
 
@@ -431,8 +439,15 @@ def test_a_group_too_large_for_the_device_runs_as_programs_that_fit(tmp_path, mo
                  "--name", "b", "--no-progress"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("fdrl run: error: b: its 2 run(s) x 2 clients need ")
-    assert "(replay buffers of 10 transitions in float32)" in err and "--td3.buffer-size" in err
-    assert "Traceback" not in err and not (big / "b").exists()
+    assert "of it networks of width 8 and their optimizer states)" in err and "lower --td3.hidden" in err
+    assert "--td3.buffer-size" not in err and "Traceback" not in err and not (big / "b").exists()
+    # where the replay buffers take most of it, they are what the message blames
+    assert main(["run", "--method", "QAvg", "--rounds", "2", "--clients", "2", "--seeds", "2", "--td3.hidden", "8",
+                 "--td3.batch-size", "4", "--td3.warmup-steps", "3", "--local-steps", "500", "--out", str(big),
+                 "--name", "b", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "of it replay buffers of 1,000 transitions in float32)" in err
+    assert "--td3.buffer-size" in err and "--td3.hidden" not in err and not (big / "b").exists()
 
 
 def _tree_bytes(folder):

@@ -81,7 +81,7 @@ def test_bench_times_the_sharded_path_beside_the_unsharded_one(tmp_path):
 
 
 @pytest.mark.parametrize("argv,message", [
-    (["--num-processes", "2"], "--num-processes > 1 needs --coordinator"),
+    (["--num-processes", "2"], "--num-processes and --process-id need --coordinator"),
     (["--coordinator", "localhost:1234"], "needs --num-processes and --process-id"),
     (["--coordinator", "localhost:1234", "--num-processes", "2", "--process-id", "2"], "process_id: got 2"),
 ])
