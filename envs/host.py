@@ -25,6 +25,8 @@ import numpy as np
 
 from envs.base import Task, TaskUnavailable
 
+NEEDS_BOX2D = "needs Box2D: pip install -e '.[box2d]' in the fdrl_jax checkout (or: pip install box2d pygame)"
+
 
 def _gymnasium():
     try:
@@ -157,7 +159,7 @@ def _lunar_module():
     try:
         from gymnasium.envs.box2d import lunar_lander
     except (ImportError, gym.error.DependencyNotInstalled) as e:
-        raise TaskUnavailable("lunarlander", "needs Box2D: pip install 'fdrl_jax[box2d]' (or: pip install box2d pygame)") from e
+        raise TaskUnavailable("lunarlander", NEEDS_BOX2D) from e
     return lunar_lander
 
 
@@ -219,7 +221,7 @@ def make_bipedal_hardcore():
     try:
         from gymnasium.envs.box2d import bipedal_walker
     except (ImportError, gym.error.DependencyNotInstalled) as e:
-        raise TaskUnavailable("bipedalwalkerhardcore", "needs Box2D: pip install 'fdrl_jax[box2d]' (or: pip install box2d pygame)") from e
+        raise TaskUnavailable("bipedalwalkerhardcore", NEEDS_BOX2D) from e
 
     class ObstacleMixWalker(bipedal_walker.BipedalWalker):
         """BipedalWalkerHardcore with per-client obstacle weights (stump, stairs, pit)."""
@@ -286,8 +288,8 @@ def gymnasium_task(env_id: str, **kwargs) -> HostTask:
     except gym.error.Error as e:
         raise TaskUnavailable(env_id, f"could not be made by gymnasium: {e}") from e
     except ImportError as e:  # gymnasium's MuJoCo tasks import imageio, an extra of gymnasium's
-        raise TaskUnavailable(env_id, f"needs the module {e.name!r}: pip install 'fdrl_jax[gym-mujoco]' for "
-                                      "gymnasium's MuJoCo tasks") from e
+        raise TaskUnavailable(env_id, f"needs the module {e.name!r}: pip install -e '.[gym-mujoco]' in the "
+                                      "fdrl_jax checkout, for gymnasium's MuJoCo tasks") from e
     space, obs_space = probe.action_space, probe.observation_space
     limit = probe.spec.max_episode_steps or 1000
     probe.close()

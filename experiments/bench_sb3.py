@@ -39,7 +39,7 @@ def bench_sb3(task: str, agents: int = 2, steps: int = 1000, warmup: int = 300, 
         from stable_baselines3 import TD3
         from stable_baselines3.common.noise import NormalActionNoise
     except ImportError as e:
-        raise PeerUnavailable(f"the stable-baselines3 peer needs the bench extra (pip install -e '.[bench]'): {e}")
+        raise PeerUnavailable(f"the stable-baselines3 peer needs the bench extra (pip install -e '.[bench]' in the fdrl_jax checkout): {e}")
     if task not in GYM_IDS or task == "cartpole":
         raise PeerUnavailable(f"task {task!r} has no continuous-action gymnasium twin for SB3's TD3")
     if device == "auto":

@@ -46,14 +46,14 @@ def _distributed(coordinator: str | None, num_processes: int | None, process_id:
     """jax.distributed.initialize from the flags, else from JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES /
     JAX_PROCESS_ID; nothing when neither names a coordinator (one process). Every value is checked before
     JAX is asked; a coordinator or peer that does not come within `timeout_s` is one line (rendezvous.py)."""
-    if coordinator is None and "JAX_COORDINATOR_ADDRESS" in os.environ:
-        coordinator = _env("JAX_COORDINATOR_ADDRESS", _address)
-    if coordinator is None:
-        if num_processes not in (None, 1) or process_id not in (None, 0):
-            raise ConfigError("coordinator", "--num-processes and --process-id need --coordinator HOST:PORT")
-        return
+    coordinator = coordinator or _env("JAX_COORDINATOR_ADDRESS", _address)
     num_processes = num_processes or _env("JAX_NUM_PROCESSES", _positive_int)
     process_id = process_id if process_id is not None else _env("JAX_PROCESS_ID", _non_negative_int)
+    if coordinator is None:
+        if num_processes not in (None, 1) or process_id not in (None, 0):
+            raise ConfigError("coordinator", "--num-processes and --process-id need --coordinator HOST:PORT (as "
+                              "flags or as JAX_NUM_PROCESSES, JAX_PROCESS_ID and JAX_COORDINATOR_ADDRESS)")
+        return
     if num_processes is None or process_id is None:
         raise ConfigError("coordinator", "needs --num-processes and --process-id (or JAX_NUM_PROCESSES, JAX_PROCESS_ID)")
     if not 0 <= process_id < num_processes:
@@ -210,13 +210,30 @@ def _patterns(text: str) -> list[str]:
     return patterns
 
 
+def _path(text: str, what: str) -> Path:
+    if not text.strip() or "\0" in text:
+        raise argparse.ArgumentTypeError(f"expected a {what} path, got {text!r}")
+    return Path(text)
+
+
+def _exists(path: Path, text: str) -> bool:
+    """Whether `path` exists; a path that the system cannot even look up (a name too long) is refused."""
+    try:
+        return path.exists()
+    except OSError as err:
+        raise argparse.ArgumentTypeError(f"{text[:80]!r}: {err.strerror}") from None
+
+
 def _folder(text: str) -> str:
     """A folder that exists or can be made: its nearest existing ancestor is a writable folder. Checked
     before anything runs, so a mistyped --out fails in a line, not after the first chunk."""
-    path = Path(text)
-    existing = next(p for p in (path, *path.parents) if p.exists())
+    path = _path(text, "folder")
+    existing = next(p for p in (path, *path.parents) if _exists(p, text))
     if not existing.is_dir():
         raise argparse.ArgumentTypeError(f"{text!r}: {existing} is a file, not a folder")
+    if (existing / "config.json").is_file() and (existing / "metrics.jsonl").is_file():
+        raise argparse.ArgumentTypeError(f"{text!r} is one run's folder; name the folder that holds the runs "
+                                         f"({existing.parent})")
     if not _writable(existing):
         raise argparse.ArgumentTypeError(f"{text!r}: cannot write in {existing}")
     return text
@@ -225,8 +242,8 @@ def _folder(text: str) -> str:
 def _json_file(text: str) -> str:
     """A new file, in a folder that exists: the rows are written after each measurement, and a file that
     this command did not create is never replaced."""
-    path = Path(text)
-    if path.is_dir():
+    path = _path(text, "file")
+    if _exists(path, text) and path.is_dir():
         raise argparse.ArgumentTypeError(f"{text!r} is a folder; expected a file name such as rows.json")
     if path.exists() or path.is_symlink():
         raise argparse.ArgumentTypeError(f"{text!r} exists; name a new file (nothing is replaced)")

@@ -28,7 +28,11 @@ def meet(address: str, num_processes: int, process_id: int, timeout_s: float) ->
 
 def _host(port: int, num_processes: int, deadline: float, address: str, timeout_s: float) -> None:
     peers: dict[int, socket.socket] = {}
-    with _server(port) as server:
+    try:
+        server = _server(port)
+    except OSError as err:
+        raise RendezvousError(f"process 0 cannot listen on {address} ({err.strerror}); choose a free port") from None
+    with server:
         try:
             while len(peers) < num_processes - 1:
                 server.settimeout(max(deadline - time.monotonic(), 1e-3))

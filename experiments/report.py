@@ -29,7 +29,11 @@ class ReportError(ValueError):
 def load_runs(folder: Path) -> tuple[list[dict], list[str]]:
     """(finished runs, names of unfinished ones) under `folder`; a run folder that fdrl did not write as it
     reads (a damaged or hand-edited file) is refused by name, before anything is written."""
-    if not folder.is_dir():
+    try:
+        is_dir = folder.is_dir()
+    except OSError as err:  # a name too long to look up
+        raise ReportError(f"folder: {str(folder)[:80]!r}: {err.strerror}") from None
+    if not is_dir:
         raise ReportError(f"folder: {folder} is not a directory")
     if (folder / "config.json").exists():
         raise ReportError(f"folder: {folder} is one run's folder; pass the folder that holds it ({folder.parent})")

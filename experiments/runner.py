@@ -41,7 +41,7 @@ from fdrl_jax.strategies import make_strategy
 from experiments.checkpoint import Checkpoints, saved_rounds
 from experiments.memory import device_memory_limit, on_out_of_memory, over_device_limit, program_bytes
 from experiments.record import CellRecord
-from experiments.store import RunFolder, safe_name, tensorboard_missing
+from experiments.store import RunFolder, name_error, safe_name, tensorboard_missing
 
 LOSS_NAMES = ("critic_loss", "actor_loss", "q", "aux_l1", "aux_l2")
 
@@ -158,6 +158,7 @@ def _meta(cell: Cell, strategy, agent, buffer, group: list[Cell], env) -> dict:
     config = cell.config
     spec = cell.spec or CellSpec(None, config.label, config.task, "")
     return {
+        "name": cell.name,  # the folder's name is an encoding of it, which a case-insensitive disk may fold
         "config": config.to_dict(),
         "cell": spec._asdict(),
         "label": config.label,
@@ -268,29 +269,45 @@ def _check_resumable(folders: list[RunFolder]) -> None:
                        "program; resume the started cells alone (--only) and then run the others")
 
 
+def _folders(group: list[Cell], out_root: str | Path, force: bool) -> list[RunFolder]:
+    """The cells' run folders, refused where a name cannot be a folder's or names another run's folder."""
+    if why := next(filter(None, (name_error(c.name) for c in group)), None):
+        raise RunError(why)
+    folders = [RunFolder(Path(out_root) / safe_name(c.name)) for c in group]
+    for c, f in zip(group, folders):  # distinct names that one disk folds into one folder (Run vs run)
+        if (other := f.recorded_name()) not in (None, c.name) and not force:
+            raise RunError(f"{f.path} holds the run {other!r}, not {c.name!r} (this disk folds their names "
+                           "together); choose another name, or --force overwrites it")
+    return folders
+
+
+def _check_unfinished(todo: list[tuple[Cell, RunFolder]], resume: bool) -> None:
+    """Without --force, a folder is continued only as it was asked for, and never silently started over."""
+    for c, f in todo:
+        recorded = f.recorded_config()
+        if recorded is not None and recorded != c.config.to_dict():
+            raise RunError(f"{f.path} holds a run of another configuration; --force overwrites it, or choose "
+                           "another output folder")
+        if f.started() and not resume:
+            raise RunError(f"{f.path} holds an unfinished run; pass --resume to continue it or --force to start over")
+    if resume:
+        _check_resumable([f for _, f in todo])
+
+
 def plan_group(group: list[Cell], out_root: str | Path, *, force: bool = False, resume: bool = False,
                checkpoint_every: int = 0, console: Console | None = None, devices: int | None = None) -> Plan | None:
     """Check the group's folders and build its program; None when every cell is finished (and not forced).
     `devices`: shard the clients over that many devices (default: all, when there are several)."""
     console = console or Console()
-    folders = [RunFolder(Path(out_root) / safe_name(c.name)) for c in group]
+    folders = _folders(group, out_root, force)
     todo = [(c, f) for c, f in zip(group, folders) if force or not f.finished(c.config.to_dict())]
     for c, f in zip(group, folders):
         if (c, f) not in todo:
             console.print(f"[dim]skip {c.name}: finished ({f.summary_path}); --force reruns it[/]")
     if not todo:
         return None
-    for c, f in todo:
-        recorded = f.recorded_config()
-        if force:
-            continue
-        if recorded is not None and recorded != c.config.to_dict():
-            raise RunError(f"{f.path} holds a run of another configuration; --force overwrites it, or choose "
-                           "another output folder")
-        if f.started() and not resume:
-            raise RunError(f"{f.path} holds an unfinished run; pass --resume to continue it or --force to start over")
-    if resume and not force:
-        _check_resumable([f for _, f in todo])
+    if not force:
+        _check_unfinished(todo, resume)
 
     config = todo[0][0].config
     batch = config.clients * sum(c.config.seeds for c, _ in todo)  # environments stepped together
@@ -688,16 +705,23 @@ def _check_named_run(root: Path, name: str | None) -> None:
         raise RunError(f"--resume: no run named {name!r} in {root}{listed}")
 
 
+def _taken(folder: RunFolder, name: str, config: Config) -> bool:
+    """The folder holds another run: another configuration, or another name that the disk folded into it."""
+    return folder.path.exists() and (folder.recorded_config() != config.to_dict()
+                                     or folder.recorded_name() not in (None, name))
+
+
 def run(config: Config, out_root: str | Path = "runs", name: str | None = None, console: Console | None = None,
         progress: bool = True, **kw) -> dict:
     """Validate and run one configuration (all seeds batched) into `out_root/name`; returns its summary."""
     config = validate(config)
+    if name is not None and (why := name_error(name)):
+        raise RunError(why)
     if kw.get("resume") and not kw.get("force"):
         _check_named_run(Path(out_root), name)
     name = name or f"{time.strftime('%Y%m%d-%H%M%S')}-{config.label.lower()}-{config.task}"
     if not (kw.get("resume") or kw.get("force")):  # never overwrite another run: take the next free name
         root, i, base = Path(out_root), 1, name
-        while (root / safe_name(name)).exists() and RunFolder(root / safe_name(name)).recorded_config() != \
-                config.to_dict():
+        while _taken(RunFolder(root / safe_name(name)), name, config):
             name, i = f"{base}-{i}", i + 1
     return run_group([Cell(name, config)], out_root, console=console, progress=progress, **kw)[0]

@@ -33,7 +33,7 @@ def tensorboard_missing() -> str | None:
     try:
         import tensorboardX  # noqa: F401
     except ImportError:
-        return "needs tensorboardX: pip install 'fdrl_jax[tensorboard]'"
+        return "needs tensorboardX: pip install -e '.[tensorboard]' in the fdrl_jax checkout"
     return None
 
 
@@ -44,6 +44,19 @@ def safe_name(name: str) -> str:
     body = name.lstrip(".")
     head = "%2E" * (len(name) - len(body))
     return head + "".join(c if c.isalnum() or c in "._+-" else _percent(c) for c in body)
+
+
+NAME_BYTES = 255  # the longest file name of common file systems (ext4, APFS, NTFS)
+
+
+def name_error(name: str) -> str | None:
+    """Why `name` cannot name a run folder, or None."""
+    if not name:
+        return "name: expected a non-empty run name (an empty one would be the output folder itself)"
+    if len(safe_name(name).encode()) > NAME_BYTES:
+        return (f"name: {name[:40]!r}... is {len(safe_name(name).encode())} bytes as a folder name; "
+                f"allowed: at most {NAME_BYTES} (UTF-8; characters other than letters, digits and ._+- count thrice)")
+    return None
 
 
 def _percent(c: str) -> str:
@@ -76,6 +89,14 @@ class RunFolder:
             return json.loads((self.path / "config.json").read_text())["config"]
         except (OSError, ValueError, KeyError):
             return None
+
+    def recorded_name(self) -> str | None:
+        """The run name that made this folder (older folders do not record it)."""
+        try:
+            name = json.loads((self.path / "config.json").read_text()).get("name")
+        except (OSError, ValueError, AttributeError):
+            return None
+        return name if isinstance(name, str) else None
 
     def finished(self, config: dict) -> bool:
         return self.summary_path.exists() and self.recorded_config() == config

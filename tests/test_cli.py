@@ -117,7 +117,7 @@ def test_tensorboard_without_tensorboardx_exits_2_before_anything_runs(tmp_path,
     monkeypatch.setitem(sys.modules, "tensorboardX", None)  # import fails as when it is not installed
     assert main(["run", "--out", str(tmp_path), "--tensorboard"]) == 2
     err = capsys.readouterr().err
-    assert "fdrl run: error: tensorboard: needs tensorboardX: pip install 'fdrl_jax[tensorboard]'" in err
+    assert "fdrl run: error: tensorboard: needs tensorboardX: pip install -e '.[tensorboard]' in the fdrl_jax checkout" in err
     assert not any(tmp_path.iterdir())
     # the library's callers too: before anything is compiled or written
     from experiments.runner import Cell, RunError, run_cells, run_group

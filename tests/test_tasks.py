@@ -197,7 +197,7 @@ def test_gymnasium_task_missing_a_module_is_a_clear_error(tmp_path, capsys, monk
     monkeypatch.setattr(gym, "make", make)
     assert main(_tiny_argv(tmp_path, "gym:HalfCheetah-v5")) == 2
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "needs the module 'imageio': pip install 'fdrl_jax[gym-mujoco]'" in err, err
+    assert err.count("\n") == 1 and "needs the module 'imageio': pip install -e '.[gym-mujoco]' in the fdrl_jax checkout" in err, err
     assert not any(tmp_path.iterdir())
 
 
