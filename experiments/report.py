@@ -19,7 +19,7 @@ import numpy as np
 
 from experiments.compare import Comparison, comparisons, markdown
 from experiments.presets import TITLES
-from experiments.store import RunFolder, per_round_returns
+from experiments.store import RunFolder, per_round_returns, safe_name, write_text
 
 
 class ReportError(ValueError):
@@ -156,11 +156,30 @@ def _curves(runs: list[dict], table_key: str, out: Path) -> list[Path]:
         ax.legend(fontsize=7)
         ax.grid(alpha=0.3)
         fig.tight_layout()
-        path = out / f"curves-{table_key}-{column}.png"
+        path = _curve_path(out, table_key, column)
         fig.savefig(path, dpi=120)
         plt.close(fig)
         paths.append(path)
     return paths
+
+
+def _curve_path(out: Path, table_key: str, column: str) -> Path:
+    return out / safe_name(f"curves-{table_key}-{column}.png")  # a task name is one component, whatever it holds
+
+
+MANIFEST = ".fdrl-report"  # the names of the files that reports wrote in a folder: the only ones a report replaces
+
+
+def _claim(out: Path, paths: list[Path]) -> None:
+    """Refuse to replace a file that no report wrote; then record `paths` as the report's own."""
+    manifest = out / MANIFEST
+    try:
+        own = set(manifest.read_text().splitlines())
+    except (OSError, ValueError):
+        own = set()
+    if other := next((p for p in paths if p.exists() and p.name not in own), None):
+        raise ReportError(f"out: {other} exists and no fdrl report wrote it; name another --out, or move it")
+    write_text(manifest, "".join(f"{n}\n" for n in sorted(own | {p.name for p in paths})))
 
 
 def merge_runs(folders: list[Path]) -> tuple[list[dict], list[str]]:
@@ -242,7 +261,11 @@ def write_report(folders, out: str | Path | None = None, with_iqm: bool = False,
         raise ReportError(f"folder: no finished run under {', '.join(map(str, folders))} "
                           "(a run is finished once its summary.json exists)")
     out = Path(out) if out else folders[0]
+    md, path_csv, path_cmp = out / "report.md", out / "report.csv", out / "comparisons.csv"
+    curves = [_curve_path(out, f"t{r['cell']['table']}" if r["cell"]["table"] else "runs", r["cell"]["column"])
+              for r in runs] if plots else []
     out.mkdir(parents=True, exist_ok=True)
+    _claim(out, [md, path_csv, path_cmp, *dict.fromkeys(curves)])
     if with_iqm:
         for r in runs:
             seeds = r["summary"]["final_return_seeds"]
@@ -257,7 +280,6 @@ def write_report(folders, out: str | Path | None = None, with_iqm: bool = False,
     lines += markdown(rows, notes)
     if unfinished:
         lines += [f"Unfinished (no summary yet): {', '.join(unfinished)}", ""]
-    md, path_csv, path_cmp = out / "report.md", out / "report.csv", out / "comparisons.csv"
     md.write_text("\n".join(lines))
     _write_csv(path_csv, runs, with_iqm)
     _write_comparisons(path_cmp, rows)

@@ -274,8 +274,11 @@ def _folders(group: list[Cell], out_root: str | Path, force: bool) -> list[RunFo
     if why := next(filter(None, (name_error(c.name) for c in group)), None):
         raise RunError(why)
     folders = [RunFolder(Path(out_root) / safe_name(c.name)) for c in group]
-    for c, f in zip(group, folders):  # distinct names that one disk folds into one folder (Run vs run)
-        if (other := f.recorded_name()) not in (None, c.name) and not force:
+    for c, f in zip(group, folders):
+        if f.path.is_dir() and f.recorded_config() is None and any(f.path.iterdir()):  # not even under --force
+            raise RunError(f"{f.path} holds files that no fdrl run wrote (or its config.json is damaged); "
+                           "choose another name or --out, or move them")
+        if (other := f.recorded_name()) not in (None, c.name) and not force:  # Run vs run on a case-folding disk
             raise RunError(f"{f.path} holds the run {other!r}, not {c.name!r} (this disk folds their names "
                            "together); choose another name, or --force overwrites it")
     return folders

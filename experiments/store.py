@@ -20,12 +20,16 @@ import numpy as np
 FINAL_WINDOW = 10  # the paper's final return: mean over the last 10 rounds
 
 
-def write_json(path: str | Path, data: Any) -> None:
+def write_text(path: str | Path, text: str) -> None:
     """Written to a temporary file beside it and renamed, so a crash or Ctrl-C never leaves half a file."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(data, indent=2))
+    tmp.write_text(text)
     tmp.replace(path)
+
+
+def write_json(path: str | Path, data: Any) -> None:
+    write_text(path, json.dumps(data, indent=2))
 
 
 def tensorboard_missing() -> str | None:

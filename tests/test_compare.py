@@ -88,3 +88,17 @@ def test_report_refuses_two_runs_of_one_cell_and_a_run_folder_in_one_line(tmp_pa
     err = capsys.readouterr().err
     assert f"is one run's folder; pass the folder that holds it ({tmp_path / 'a'})" in err
     assert not (tmp_path / "r").exists() and not (tmp_path / "a" / "qavg" / "report.md").exists()
+
+
+def test_a_report_replaces_only_the_files_that_a_report_wrote(tmp_path, capsys):
+    _run(tmp_path / "a" / "qavg", "QAvg", [1.0, 2.0])
+    assert main(["report", str(tmp_path / "a"), "--no-plots"]) == 0
+    assert main(["report", str(tmp_path / "a"), "--no-plots"]) == 0  # its own files: replaced
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "report.md").write_text("my notes\n")
+    capsys.readouterr()
+    assert main(["report", str(tmp_path / "a"), "--out", str(mine), "--no-plots"]) == 2
+    err = capsys.readouterr().err
+    assert err == f"fdrl report: error: out: {mine / 'report.md'} exists and no fdrl report wrote it; name another --out, or move it\n"
+    assert (mine / "report.md").read_text() == "my notes\n" and [p.name for p in mine.iterdir()] == ["report.md"]

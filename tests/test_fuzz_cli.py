@@ -20,7 +20,7 @@ from experiments import bench, bench_envs, cli, rendezvous, runner
 BAD = ["abc", "-1", "0", "1e3", "", "nan", "inf", "-inf", str(2**70), "none", "1,2", "0.5", "1"]
 BASE = {"run": [], "table": ["2"], "grid": ["grid.toml"], "report": ["good"], "bench": [], "bench-envs": []}
 NAMES = ["", ".", "..", "../up", "a/b", "ä", "ö", "Run", "%2E", "x" * 300, "ä" * 130, "-", " ", "\t", "a\x00b"]
-PATHS = ["", ".", "..", "/", "/dev/null", "no/such/folder", "file.txt", "file.txt/below", "runs/done",
+PATHS = ["", ".", "..", "/", "/dev/null", "no/such/folder", "file.txt", "file.txt/below", "runs/done", "mine",
          "ä", "x" * 300, "/proc/1/nope"]
 
 
@@ -77,6 +77,10 @@ def _workspace(root: Path) -> dict[str, Path]:
         (root / "damaged" / name / "r" / file).write_bytes(data)
     (root / "file.txt").write_text("a user's file that no command may replace\n")
     (root / "rows.json").write_text("[]\n")
+    (root / "runs" / "notes" / "checkpoint").mkdir(parents=True)  # a user's folder among the runs
+    (root / "runs" / "notes" / "metrics.jsonl").write_text("a user's file\n")
+    (root / "mine").mkdir()
+    (root / "mine" / "report.md").write_text("a user's notes, which no report may replace\n")
     (root / "grid.toml").write_text("name = 'g'\n[base]\nrounds = 2\nclients = 2\n[grid]\nmethod = ['QAvg']\n")
     (root / "latin1.toml").write_bytes(b"name = '\xe4'\n")
     for name, text in GRIDS.items():
@@ -133,7 +137,8 @@ def invocations() -> list[tuple[str, list[str], dict[str, str]]]:
     cases += [("resume", ["run", *argv, "--out", "runs"], {}) for argv in (
         ["--resume"], ["--resume", "--name", "hlaf"], ["--resume", "--name", "half"], ["--resume", "--name", "other"],
         ["--resume", "--name", "done"], ["--name", "half"], ["--name", "other"], ["--name", "run"],
-        ["--resume", "--name", "run"], ["--resume", "--name", ""])]
+        ["--resume", "--name", "run"], ["--resume", "--name", ""], ["--resume", "--name", "notes"],
+        ["--force", "--name", "notes"], ["--name", "notes"])]
     return cases
 
 
@@ -193,12 +198,14 @@ def test_the_fuzzed_resumes_each_refuse_with_their_own_reason(tmp_path, monkeypa
     before = _hashes(ws)
     reasons = {
         ("--resume",): "--resume needs --name",
-        ("--resume", "--name", "hlaf"): "--resume: no run named 'hlaf' in runs; the runs there: done, half, other, run",
+        ("--resume", "--name", "hlaf"): "--resume: no run named 'hlaf' in runs; the runs there: done, half, notes, other, run",
         ("--resume", "--name", "half"): "has rounds recorded but no checkpoint to continue from",
         ("--resume", "--name", "other"): "holds a run of another configuration",
         ("--name", "half"): "holds an unfinished run; pass --resume",
         ("--resume", "--name", "run"): "runs/run holds the run 'Run', not 'run' (this disk folds their names",
         ("--resume", "--name", ""): "name: expected a non-empty run name",
+        ("--resume", "--name", "notes"): "runs/notes holds files that no fdrl run wrote",
+        ("--force", "--name", "notes"): "runs/notes holds files that no fdrl run wrote",
     }
     for argv, reason in reasons.items():
         assert _invoke(["run", *argv, "--out", "runs"]) == 2, argv
@@ -224,6 +231,7 @@ ISSUE_CASES = {  # the cases that the hardening was asked for, each refused in i
     ("run", "--devices", "0"): "argument --devices: expected an integer in [1, 2**31), got '0'",
     ("run", "--out", "runs/done"): "'runs/done' is one run's folder; name the folder that holds the runs (runs)",
     ("run", "--name", ""): "name: expected a non-empty run name",
+    ("report", "good", "--out", "mine"): "out: mine/report.md exists and no fdrl report wrote it",
 }
 
 
