@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 
 import envs
-from experiments.profile import piece_loop
+from experiments.bench_pieces import piece_loop
 from experiments.roofline import update_pieces
 from experiments.timing import median_spread, timed_calls
 from fdrl_jax.config import Config, validate

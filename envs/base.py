@@ -45,6 +45,9 @@ class Task:
     # its physics run in host callbacks of the compiled program (MuJoCo C): one process steps every client,
     # so it runs in one process (on any number of its devices)
     host_physics: bool = False
+    # the whole environment is gymnasium's, stepped on the host (envs/host.py): its state cannot be saved
+    # in a checkpoint, and it runs on one device
+    host: bool = False
 
 
 class TaskUnavailable(RuntimeError):

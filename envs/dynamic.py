@@ -127,7 +127,7 @@ class DynamicEnv:
         environment to reuse (host tasks; ignored by JAX tasks)."""
         kp, kr = jax.random.split(key)
         params = self.episode_params(kp, centre)
-        if getattr(self.task, "host", False):
+        if self.task.host:
             physics, obs = self.task.open(kr, params, None if like is None else like.physics)
         else:
             physics = self.task.reset(kr, params)
@@ -152,7 +152,7 @@ class DynamicEnv:
         to 1,000 steps). The values are the same either way."""
         t = state.t + 1
         time_up = t >= self.task.max_episode_steps
-        if getattr(self.task, "host", False):
+        if self.task.host:
             return self._host_step(key, state, action, centre, t, time_up)
         physics, reward, terminated = self.task.step(state.physics, action, state.params)
         next_obs = self.noisy(jax.random.fold_in(key, _STEP_NOISE), self.task.observe(physics, state.params), centre)

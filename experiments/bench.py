@@ -24,12 +24,10 @@ import envs
 from fdrl_jax import sharding
 from fdrl_jax.communication import tree_bytes
 from fdrl_jax.config import Config, ConfigError, validate
-from fdrl_jax.replay import replay_bytes
-from fdrl_jax.round import flat_local_phase, make_federation
-from fdrl_jax.strategies import make_strategy
-from experiments.memory import on_out_of_memory, over_device_limit
+from fdrl_jax.program import make_program
+from experiments.device_memory import on_out_of_memory, over_device_limit
 from experiments.roofline import roofline, update_cost
-from experiments.store import write_json
+from experiments.run_folder import write_json
 from experiments.timing import median_spread, timed_calls
 
 
@@ -38,7 +36,7 @@ def client_bytes(client) -> dict[str, int]:
     agent = client.agent
     nets = [n for n in (agent.actor, agent.critic, agent.aux) if n is not None]
     return {
-        "buffer": replay_bytes(client.buffer),
+        "buffer": tree_bytes(client.buffer.data),
         "params": sum(tree_bytes(n.variables) for n in nets) + tree_bytes((agent.actor_target, agent.critic_target)),
         "optimizer": sum(tree_bytes(n.opt_state) for n in nets),
     }
@@ -54,30 +52,23 @@ def bench_updates(config: Config, clients: int, seeds: int = 1, steps: int = 100
     config = validate(config.replace(clients=clients, seeds=seeds, rounds=1, local_steps=steps))
     backend = envs.resolve_backend(config.task, config.env.backend, clients * seeds)
     env = envs.make_env(config.task, dataclasses.replace(config.env, backend=backend))
-    fed = make_federation(config, env, make_strategy(config, env))
-    warmup = config.td3.warmup_steps
-
-    def local(clients_state):
-        if devices is None:  # runs x clients as one vmapped axis, as the unsharded round has them
-            out, metrics = flat_local_phase(fed.client, 2)(clients_state, jnp.int32(warmup))
-        else:
-            run = lambda c: jax.vmap(fed.client.local_phase, in_axes=(0, None))(c, jnp.int32(warmup))
-            out, metrics = jax.vmap(run)(clients_state)
-        return out, metrics["critic_loss"]
-
-    def make_state(keys):
-        return (fed.runs_init(keys) if devices is None else jax.vmap(fed.init)(keys)).clients
-
     keys = jax.random.split(jax.random.key(config.seed), seeds)
-    abstract = jax.eval_shape(make_state, keys)  # compiled, and checked to fit, before any state is made
-    init, jitted = jax.jit(make_state), jax.jit(local, donate_argnums=0)
+    mesh = None
     if devices is not None:
         mesh = sharding.client_mesh(devices)
         sharding.check_clients(clients, mesh)
-        split = jax.tree.map(lambda _: sharding.client_sharding(mesh), abstract)
-        init = jax.jit(make_state, out_shardings=split)
-        jitted = jax.jit(local, donate_argnums=0, in_shardings=(split,),
-                         out_shardings=(split, sharding.client_sharding(mesh)))
+    program = make_program(config, env, mesh=mesh, keys=keys)
+    warmup = jnp.int32(config.td3.warmup_steps)
+
+    def local(clients_state):
+        out, metrics = program.local(clients_state, warmup)
+        return out, metrics["critic_loss"]
+
+    abstract = program.abstract.clients  # compiled, and checked to fit, before any state is made
+    split = None if mesh is None else program.shardings.clients
+    jitted = jax.jit(local, donate_argnums=0) if mesh is None else jax.jit(
+        local, donate_argnums=0, in_shardings=(split,), out_shardings=(split, sharding.client_sharding(mesh)))
+    init = lambda keys: program.init(keys).clients
     t0 = time.perf_counter()
     compiled = jitted.lower(abstract).compile()
     compile_s = time.perf_counter() - t0
@@ -126,32 +117,18 @@ def main_bench(config: Config, clients: list[int], seeds: list[int], steps: int,
     """Every (K, seeds) of `config` on each of `backends` (the MuJoCo tasks' physics engines; default: the
     config's), plain TD3 beside it (`plain`), and stable-baselines3's TD3 with `peer`
     agents timed one after another (0: no peer); `pieces`: the client counts at which each piece of
-    `config`'s update is also timed alone (experiments/profile.py). Rows go to `out` as they come; a
+    `config`'s update is also timed alone (experiments/bench_pieces.py). Rows go to `out` as they come; a
     table is printed last."""
     from rich.console import Console
 
-    for d in devices or []:  # before anything is timed: a bad --devices or --pieces fails in a line
-        mesh = sharding.client_mesh(d)
-        for k in clients:
-            sharding.check_clients(k, mesh)
-    missing = [k for k in pieces or [] if k not in clients]
-    if missing:
-        raise ConfigError("pieces", f"got {missing[0]}; each must be one of the client counts timed "
-                          f"({', '.join(map(str, clients))})")
+    _check_bench_args(clients, devices, pieces)
     console = Console(width=160)
     engines = backends if backends and config.task in envs.MUJOCO_TASKS else [config.env.backend]
     labels = [v.replace(env=dataclasses.replace(v.env, backend=b)) for b in engines
               for v in [config] + ([config.replace(st=False, am=False)] if plain else [])]
     rows: list[dict] = []
-    peer_row = None
-    if peer:
-        from experiments.bench_sb3 import bench_sb3
-
-        peer_row = bench_sb3(config.task, agents=peer, steps=peer_steps, hidden=config.td3.hidden,
-                             batch_size=config.td3.batch_size)
-        console.print(f"{'SB3 TD3':>12} {config.task} {peer} agents one after another: "
-                      f"{peer_row['client_updates_per_s']:,.0f} updates/s on {peer_row['device']} "
-                      f"(torch {peer_row['torch']}); K sequential agents run at this rate for every K")
+    peer_row = _bench_peer(config, peer, peer_steps, console) if peer else None
+    if peer_row is not None:
         rows.append(peer_row)
     costs: dict = {}  # per label: the model is compiled once, not per client count
     too_large: dict = {}  # per label: the smallest (K, seeds) that did not fit; larger ones are not tried
@@ -171,42 +148,78 @@ def main_bench(config: Config, clients: list[int], seeds: list[int], steps: int,
                 if peer_row is not None:
                     row["x_sb3"] = row["client_updates_per_s"] / peer_row["client_updates_per_s"]
                 rows.append(row)
-                mem = row["bytes_per_client"]
-                on = f" on {row['backend']}" if row["backend"] else ""
-                console.print(f"{row['label']:>12} {row['task']}{on} K={k:<5d} seeds={s:<3d} "
-                              f"{row['client_updates_per_s']:12,.0f} client-updates/s (spread {row['spread']:.1%})  "
-                              f"compile {row['compile_s']:.1f} s  per client: buffer {mem['buffer'] / 1e6:.1f} MB, "
-                              f"params {mem['params'] / 1e6:.2f} MB, optimizer {mem['optimizer'] / 1e6:.2f} MB")
+                _print_row(row, k, s, console)
                 if out:  # the rate is kept before the cost model compiles (tens of seconds on a GPU)
                     write_json(out, rows)
-                for d in devices or []:  # the sharded code path beside the unsharded one
-                    shard_row = bench_updates(c, k, s, steps, repeats, devices=d)
-                    shard_row["x_unsharded_time"] = row["client_updates_per_s"] / shard_row["client_updates_per_s"]
-                    console.print(f"{c.label:>12} {c.task} K={k} sharded over {d} device(s): "
-                                  f"{shard_row['client_updates_per_s']:,.0f} client-updates/s, "
-                                  f"{shard_row['x_unsharded_time']:.3f}x the unsharded time")
-                    rows.append(shard_row)
+                rows += [_bench_sharded(c, k, s, steps, repeats, d, row, console) for d in devices or []]
                 if c.label not in costs:
                     costs[c.label] = update_cost(c, envs.make_env(c.task, c.env))
                 row.update(_with_model(row, costs[c.label]))
                 if k in (pieces or []) and c is labels[0] and s == seeds[0]:
-                    from experiments.profile import profile_pieces, profile_table
+                    from experiments.bench_pieces import profile_pieces, profile_table
 
                     row["profile"] = profile_pieces(c, envs.make_env(c.task, c.env), k, cost=costs[c.label])
                     console.print(profile_table(row["profile"], row["median_s"] / steps))
                 if out:
                     write_json(out, rows)
             for b in engines if plain else []:
-                pair = [r for r in rows if r.get("clients") == k and r.get("seeds") == s and "devices" in r
-                        and r["devices"] is None and r["backend"] in (b, None)]
-                if len(pair) == 2:
-                    full, base = pair
-                    full["x_plain_time"] = base["client_updates_per_s"] / full["client_updates_per_s"]
-                    console.print(f"   ST + AM cost: {full['x_plain_time']:.2f}x plain TD3's time per update")
+                _plain_ratio(rows, k, s, b, console)
     if out:
         write_json(out, rows)
     console.print(summary_table(rows))
     return rows
+
+
+def _check_bench_args(clients: list[int], devices: list[int] | None, pieces: list[int] | None) -> None:
+    """Before anything is timed: a bad --devices or --pieces fails in a line."""
+    for d in devices or []:
+        mesh = sharding.client_mesh(d)
+        for k in clients:
+            sharding.check_clients(k, mesh)
+    missing = [k for k in pieces or [] if k not in clients]
+    if missing:
+        raise ConfigError("pieces", f"got {missing[0]}; each must be one of the client counts timed "
+                          f"({', '.join(map(str, clients))})")
+
+
+def _bench_peer(config: Config, peer: int, peer_steps: int, console) -> dict:
+    from experiments.bench_sb3 import bench_sb3
+
+    row = bench_sb3(config.task, agents=peer, steps=peer_steps, hidden=config.td3.hidden,
+                    batch_size=config.td3.batch_size)
+    console.print(f"{'SB3 TD3':>12} {config.task} {peer} agents one after another: "
+                  f"{row['client_updates_per_s']:,.0f} updates/s on {row['device']} "
+                  f"(torch {row['torch']}); K sequential agents run at this rate for every K")
+    return row
+
+
+def _print_row(row: dict, k: int, s: int, console) -> None:
+    mem = row["bytes_per_client"]
+    on = f" on {row['backend']}" if row["backend"] else ""
+    console.print(f"{row['label']:>12} {row['task']}{on} K={k:<5d} seeds={s:<3d} "
+                  f"{row['client_updates_per_s']:12,.0f} client-updates/s (spread {row['spread']:.1%})  "
+                  f"compile {row['compile_s']:.1f} s  per client: buffer {mem['buffer'] / 1e6:.1f} MB, "
+                  f"params {mem['params'] / 1e6:.2f} MB, optimizer {mem['optimizer'] / 1e6:.2f} MB")
+
+
+def _bench_sharded(c: Config, k: int, s: int, steps: int, repeats: int, d: int, row: dict, console) -> dict:
+    """The sharded code path over `d` devices, beside the unsharded `row`."""
+    shard_row = bench_updates(c, k, s, steps, repeats, devices=d)
+    shard_row["x_unsharded_time"] = row["client_updates_per_s"] / shard_row["client_updates_per_s"]
+    console.print(f"{c.label:>12} {c.task} K={k} sharded over {d} device(s): "
+                  f"{shard_row['client_updates_per_s']:,.0f} client-updates/s, "
+                  f"{shard_row['x_unsharded_time']:.3f}x the unsharded time")
+    return shard_row
+
+
+def _plain_ratio(rows: list[dict], k: int, s: int, backend: str, console) -> None:
+    """ST + AM's cost: the full update's time per update over plain TD3's, on one engine."""
+    pair = [r for r in rows if r.get("clients") == k and r.get("seeds") == s and "devices" in r
+            and r["devices"] is None and r["backend"] in (backend, None)]
+    if len(pair) == 2:
+        full, base = pair
+        full["x_plain_time"] = base["client_updates_per_s"] / full["client_updates_per_s"]
+        console.print(f"   ST + AM cost: {full['x_plain_time']:.2f}x plain TD3's time per update")
 
 
 def summary_table(rows: list[dict]):

@@ -18,14 +18,14 @@ import jax.numpy as jnp
 
 import envs
 from fdrl_jax.config import EnvConfig
-from fdrl_jax.round import CLIENTS_AXIS
-from experiments.store import write_json
+from fdrl_jax.sharding import CLIENTS
+from experiments.run_folder import write_json
 from experiments.timing import median_spread, timed_calls
 
 
 def make_stepper(env: envs.DynamicEnv, batch: int, steps: int, shared_reset: bool = True):
     """`shared_reset=False`: every client resets on every step, selected where done (DynamicEnv.step)."""
-    axis = CLIENTS_AXIS if shared_reset else None
+    axis = CLIENTS if shared_reset else None
     step = jax.vmap(functools.partial(env.step, reset_axis=axis), axis_name=axis)
 
     def run(key):

@@ -17,7 +17,7 @@ from typing import Any, Callable
 
 from fdrl_jax.config import INT_LIMIT, Config, ConfigError, validate
 from experiments.args import OneLineParser, add_dataclass_flags, build_dataclass
-from experiments.store import tensorboard_missing
+from experiments.run_folder import tensorboard_missing
 
 
 def _run_control(p: argparse.ArgumentParser, out_default: str) -> None:
@@ -92,6 +92,14 @@ def _parser() -> OneLineParser:
     parser.add_argument("--version", action="version", version=_version())
     sub = parser.add_subparsers(dest="command", parser_class=OneLineParser,
                                 metavar="{run,table,grid,report,bench,bench-envs}")
+    for add in (_add_run, _add_table, _add_grid, _add_report, _add_bench, _add_bench_envs):
+        add(sub)
+    parser.commands = sub.choices  # main: an unknown flag is reported by its command's parser
+    return parser
+
+
+def _add_run(sub) -> None:
+    """`fdrl run`: every field of Config as a flag, the run controls, --name."""
     run = sub.add_parser(
         "run",
         help="train one configuration; defaults: Ours+QAvg on Pendulum, 5 clients",
@@ -101,6 +109,10 @@ def _parser() -> OneLineParser:
     add_dataclass_flags(run, Config)
     _run_control(run, "runs")
     run.add_argument("--name", default=None, help="run folder name (default: time-label-task; give one to --resume)")
+
+
+def _add_table(sub) -> None:
+    """`fdrl table N`: one of the paper's tables."""
     table = sub.add_parser("table", help="run one of the paper's tables (5 seeds a cell, batched where possible)",
                            description="Tables: 1 MuJoCo x psi, 2 Gym tasks, 3 ST/AM ablation, 4 sparsity, 5 clients.")
     table.add_argument("number", type=int, help="1, 2, 3, 4 or 5")
@@ -110,11 +122,19 @@ def _parser() -> OneLineParser:
     table.add_argument("--seeds", type=_positive_int, default=5, help="seeds per cell (default: 5)")
     table.add_argument("--report", action="store_true", help="write the report when the table is done")
     _run_control(table, "runs/tableN")
+
+
+def _add_grid(sub) -> None:
+    """`fdrl grid FILE`: the cells of a TOML grid."""
     grid = sub.add_parser("grid", help="run the cells of a TOML grid file", description="See experiments/grid.py.")
     grid.add_argument("file", help="the grid's TOML file")
     grid.add_argument("--only", type=_patterns, default=None, help="comma list of cell-name patterns")
     grid.add_argument("--report", action="store_true", help="write the report when the grid is done")
     _run_control(grid, "runs/<the grid file's name without .toml>")
+
+
+def _add_report(sub) -> None:
+    """`fdrl report FOLDER...`."""
     report = sub.add_parser("report", help="tables (Markdown, CSV), paired comparisons and learning curves of "
                                            "one or more folders of runs, merged")
     report.add_argument("folder", nargs="+", help="folders that hold run folders (e.g. the --out of fdrl run)")
@@ -122,6 +142,10 @@ def _parser() -> OneLineParser:
                         help="where to write (default: the folder itself; required with several folders)")
     report.add_argument("--iqm", action="store_true", help="add the IQM over seeds with 95%% bootstrap intervals")
     report.add_argument("--no-plots", action="store_true")
+
+
+def _add_bench(sub) -> None:
+    """`fdrl bench`: the learner's client-updates/s."""
     learner = sub.add_parser("bench", help="client-updates/s, compile time and memory of the learner",
                              description="Times the clients' local phase (env step + full update, incl. AM and "
                              "masks) for each client count and number of batched seeds; see experiments/bench.py.")
@@ -145,8 +169,12 @@ def _parser() -> OneLineParser:
                          help="comma list: also time the sharded code path over that many devices")
     learner.add_argument("--pieces", type=_positive_ints, default=None, metavar="K",
                          help="comma list of client counts at which to also time each piece of the update "
-                         "alone: where the time goes (experiments/profile.py)")
+                         "alone: where the time goes (experiments/bench_pieces.py)")
     learner.add_argument("--out", type=_json_file, default=None, help="JSON file for the rows")
+
+
+def _add_bench_envs(sub) -> None:
+    """`fdrl bench-envs`: the environments' steps/s."""
     bench = sub.add_parser(
         "bench-envs",
         help="environment steps per second and compile time per task and batch size",
@@ -163,8 +191,6 @@ def _parser() -> OneLineParser:
                        help="comma list of physics engines of the MuJoCo tasks, timed side by side (default: "
                        "mjx,mujoco; also generalized, positional, spring)")
     bench.add_argument("--out", type=_json_file, default=None, help="JSON file for the rows")
-    parser.commands = sub.choices  # main: an unknown flag is reported by its command's parser
-    return parser
 
 
 def _version() -> str:
@@ -250,7 +276,7 @@ def _json_file(text: str) -> str:
     parent = path.parent
     if not parent.is_dir():
         raise argparse.ArgumentTypeError(f"{text!r}: folder {parent} does not exist")
-    if not _writable(parent):  # the rows go to a temporary file there, renamed over the file (store.write_json)
+    if not _writable(parent):  # the rows go to a temporary file there, renamed over the file (run_folder.write_json)
         raise argparse.ArgumentTypeError(f"{text!r}: cannot write in {parent}")
     return text
 
@@ -338,52 +364,15 @@ def _main(argv: list[str] | None) -> int:
         parser.print_help()
         return 2
     if command == "bench-envs":
-        from envs import TaskUnavailable
-        from experiments.bench_envs import main_bench
-
-        return _bench("fdrl bench-envs", args["out"], (TaskUnavailable,), lambda: main_bench(
-            args["tasks"], args["batches"], args["steps"], args["repeats"], args["out"], args["backend"]))
+        return _bench_envs(args)
     if command == "bench":
-        from fdrl_jax.config import EnvConfig, TD3Config
-
-        try:
-            config = validate(Config(task=args["task"], method=args["method"],
-                                     env=EnvConfig(backend=args["backend"][0]),
-                                     td3=TD3Config(hidden=args["hidden"], batch_size=args["batch_size"])))
-        except ConfigError as err:
-            sys.stderr.write(f"fdrl bench: error: {err}\n")
-            return 2
-        from envs import TaskUnavailable
-        from experiments.bench import main_bench
-        from experiments.bench_sb3 import PeerUnavailable
-        from fdrl_jax.sharding import ShardingError
-
-        return _bench("fdrl bench", args["out"], (TaskUnavailable, PeerUnavailable, ShardingError, ConfigError),
-                      lambda: main_bench(config, args["clients"], args["seeds"], args["steps"], args["repeats"],
-                                         args["plain"], args["out"], args["peer"], args["peer_steps"], args["devices"],
-                                         args["pieces"], args["backend"]))
+        return _bench_learner(args)
     if command == "report":
         return _report(args["folder"], args["out"], args["iqm"], not args["no_plots"])
     control = {k: args.pop(k) for k in _CONTROL}
     out, prog = args.pop("out"), f"fdrl {command}"
     try:
-        if command == "run":
-            name = args.pop("name")
-            config = validate(build_dataclass(Config, args))
-            cells, out = None, out or "runs"
-        elif command == "table":
-            from experiments.presets import table_cells
-
-            cells = table_cells(args["number"], scale=args["scale"], seeds=args["seeds"], only=args["only"])
-            out = out or f"runs/table{args['number']}"
-        else:
-            from experiments.grid import load_grid
-            from experiments.presets import matches
-
-            cells = [c for c in load_grid(args["file"]) if matches(c.name, args["only"])]
-            if not cells:
-                raise ConfigError("only", f"no cell of {args['file']} matches {','.join(args['only'])!r}")
-            out = out or f"runs/{Path(args['file']).stem}"
+        name, config, cells, out = _what_to_run(command, args, out)
         if not control["compile_only"]:
             try:
                 _folder(out)  # the default, when no --out was given (an explicit one was checked by argparse)
@@ -394,6 +383,32 @@ def _main(argv: list[str] | None) -> int:
     except ConfigError as err:
         sys.stderr.write(f"{prog}: error: {err}\n")
         return 2
+    return _run(prog, control, name, config, cells, out, bool(args.get("report")))
+
+
+def _what_to_run(command: str, args: dict, out: str | None) -> tuple[str | None, Config | None, list | None, str]:
+    """(run name, config) of `fdrl run`, or the cells of a table or grid; and the output folder."""
+    if command == "run":
+        name = args.pop("name")
+        return name, validate(build_dataclass(Config, args)), None, out or "runs"
+    if command == "table":
+        from experiments.presets import table_cells
+
+        cells = table_cells(args["number"], scale=args["scale"], seeds=args["seeds"], only=args["only"])
+        return None, None, cells, out or f"runs/table{args['number']}"
+    from experiments.grid import load_grid
+    from experiments.presets import matches
+
+    cells = [c for c in load_grid(args["file"]) if matches(c.name, args["only"])]
+    if not cells:
+        raise ConfigError("only", f"no cell of {args['file']} matches {','.join(args['only'])!r}")
+    return None, None, cells, out or f"runs/{Path(args['file']).stem}"
+
+
+def _run(prog: str, control: dict, name: str | None, config: Config | None, cells: list | None, out: str,
+         report: bool) -> int:
+    """Run (or with --compile-only, compile) what was asked, then with `report` report the cells that ran;
+    a refusal or a failed run is one line."""
     # heavy imports only after the arguments are known to be good
     from envs import TaskUnavailable
     from experiments.runner import Cell, Interrupted, RunError, compile_groups, run, run_cells
@@ -423,9 +438,37 @@ def _main(argv: list[str] | None) -> int:
     except KeyboardInterrupt:
         sys.stderr.write(f"{prog}: interrupted; the rounds finished so far are in metrics.jsonl\n")
         return 130
-    if args.get("report"):
+    if report:  # also after a failed group: the report holds the cells that finished
         _report(out, None, False, True)
     return max((e.code for e in errors), default=0)
+
+
+def _bench_envs(args: dict) -> int:
+    from envs import TaskUnavailable
+    from experiments.bench_envs import main_bench
+
+    return _bench("fdrl bench-envs", args["out"], (TaskUnavailable,), lambda: main_bench(
+        args["tasks"], args["batches"], args["steps"], args["repeats"], args["out"], args["backend"]))
+
+
+def _bench_learner(args: dict) -> int:
+    from fdrl_jax.config import EnvConfig, TD3Config
+
+    try:
+        config = validate(Config(task=args["task"], method=args["method"], env=EnvConfig(backend=args["backend"][0]),
+                                 td3=TD3Config(hidden=args["hidden"], batch_size=args["batch_size"])))
+    except ConfigError as err:
+        sys.stderr.write(f"fdrl bench: error: {err}\n")
+        return 2
+    from envs import TaskUnavailable
+    from experiments.bench import main_bench
+    from experiments.bench_sb3 import PeerUnavailable
+    from fdrl_jax.sharding import ShardingError
+
+    return _bench("fdrl bench", args["out"], (TaskUnavailable, PeerUnavailable, ShardingError, ConfigError),
+                  lambda: main_bench(config, args["clients"], args["seeds"], args["steps"], args["repeats"],
+                                     args["plain"], args["out"], args["peer"], args["peer_steps"], args["devices"],
+                                     args["pieces"], args["backend"]))
 
 
 def _os_error(err: OSError) -> str:

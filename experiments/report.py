@@ -19,7 +19,7 @@ import numpy as np
 
 from experiments.compare import Comparison, comparisons, markdown
 from experiments.presets import TITLES
-from experiments.store import RunFolder, per_round_returns, safe_name, write_text
+from experiments.run_folder import RunFolder, per_round_returns, safe_name, write_text
 
 
 class ReportError(ValueError):

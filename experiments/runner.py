@@ -1,6 +1,6 @@
 """The host loop of a run group: init, jitted chunks of rounds, files, checkpoints. Side effects live here.
 
-A *cell* is one configuration with all its seeds, written to one run folder (experiments.store). Cells
+A *cell* is one configuration with all its seeds, written to one run folder (experiments.run_folder). Cells
 whose configs differ only in seed, number of seeds or observation-noise level share one compiled program:
 `group_cells` puts them in one *group*, whose runs (every seed of every cell) are the outer vmapped
 `runs` axis; psi becomes a per-run leaf of the clients' centres. Each chunk of rounds is one jitted call,
@@ -35,13 +35,11 @@ from envs import make_env
 from fdrl_jax import sharding, sparse
 from fdrl_jax.communication import tree_bytes
 from fdrl_jax.config import Config, buffer_capacity, local_steps, validate
-from fdrl_jax.replay import replay_bytes
-from fdrl_jax.round import make_chunk_fn, make_federation
-from fdrl_jax.strategies import make_strategy
+from fdrl_jax.program import make_program
 from experiments.checkpoint import Checkpoints, saved_rounds
-from experiments.memory import device_memory_limit, on_out_of_memory, over_device_limit, program_bytes
-from experiments.record import CellRecord
-from experiments.store import RunFolder, name_error, safe_name, tensorboard_missing
+from experiments.device_memory import device_memory_limit, on_out_of_memory, over_device_limit, program_bytes
+from experiments.metrics_writer import CellRecord
+from experiments.run_folder import RunFolder, name_error, safe_name, tensorboard_missing
 
 LOSS_NAMES = ("critic_loss", "actor_loss", "q", "aux_l1", "aux_l2")
 
@@ -167,7 +165,7 @@ def _meta(cell: Cell, strategy, agent, buffer, group: list[Cell], env) -> dict:
         "aux_l1_reading": config.aux.l1 if config.am else None,
         "effective_sparsity": config.effective_sparsity,
         "sparsity": _layer_sparsity(agent),
-        "replay_bytes_per_client": replay_bytes(buffer),
+        "replay_bytes_per_client": tree_bytes(buffer.data),
         "batched_with": [c.name for c in group],
         "simulator": env.task.name,  # with the physics engine that env.backend "auto" picked (e.g. hopper-mujoco)
         "versions": {"fdrl_jax": fdrl_jax.__version__, "jax": jax.__version__, "python": platform.python_version()},
@@ -317,7 +315,7 @@ def plan_group(group: list[Cell], out_root: str | Path, *, force: bool = False, 
     env = make_env(config.task, config.env, batch)  # raises TaskUnavailable before anything is written
     if len({c.config.env.obs_noise for c, _ in todo}) > 1:
         env = dataclasses.replace(env, noise_leaf=True)
-    host = getattr(env.task, "host", False)
+    host = env.task.host
     if host and (checkpoint_every or resume):
         raise RunError(f"checkpoints: {config.task} is stepped on the host (gymnasium), whose environment state "
                        "cannot be saved; run it without --checkpoint-every/--resume")
@@ -337,19 +335,12 @@ def plan_group(group: list[Cell], out_root: str | Path, *, force: bool = False, 
             sharding.check_clients(config.clients, mesh)
         except sharding.ShardingError as err:
             raise RunError(str(err)) from None
-    strategy = make_strategy(config, env)
-    fed = make_federation(config, env, strategy)
-    chunk_rounds = min(config.chunk_rounds, config.rounds)
     keys = jnp.concatenate([jax.random.split(jax.random.key(c.config.seed), c.config.seeds) for c, _ in todo])
-    init_args = (keys,)
+    noise = None
     if env.noise_leaf:  # each run's psi, in the clients' centres from the first reset on
-        init_args += (jnp.asarray(np.concatenate([np.full(c.config.seeds, c.config.env.obs_noise, np.float32)
-                                                  for c, _ in todo])),)
-    chunk_fn = make_chunk_fn(fed.round, chunk_rounds, config.rounds, None if mesh else fed.runs_round)
-    init_fn = jax.vmap(fed.init) if mesh else fed.runs_init  # the same values; see Federation
-    chunk, init, shardings = sharding.jit_sharded(chunk_fn, init_fn, init_args, mesh)
-    abstract = jax.eval_shape(init_fn, *init_args)
-    return Plan(group, todo, env, strategy, fed, chunk, init_args, init, shardings, abstract)
+        noise = np.concatenate([np.full(c.config.seeds, c.config.env.obs_noise, np.float32) for c, _ in todo])
+    p = make_program(config, env, mesh=mesh, keys=keys, obs_noise=noise)
+    return Plan(group, todo, env, p.strategy, p.federation, p.chunk, p.init_args, p.init, p.shardings, p.abstract)
 
 
 def plan_to_fit(group: list[Cell], out_root: str | Path, console: Console,
@@ -483,141 +474,210 @@ def run_group(group: list[Cell], out_root: str | Path, *, force: bool = False, r
             return [s for part, p in parts for s in run_group(part, out_root, plan=p, **kw)]
         plan = parts[0][1]
     if plan is None:
-        return [RunFolder(Path(out_root) / safe_name(c.name)).summary() for c in group]
-    todo, env, strategy, fed = plan.todo, plan.env, plan.strategy, plan.fed
-    config = todo[0][0].config
-    chunk_rounds = min(config.chunk_rounds, config.rounds)
-    seeds = [c.config.seeds for c, _ in todo]
-    offsets = np.cumsum([0] + seeds)
-
-    def cell_slice(tree, j):  # cell j's runs (the whole tree, not a copy of it, for a group of one cell)
-        return tree if len(todo) == 1 else jax.tree.map(lambda x: x[offsets[j]:offsets[j + 1]], tree)
-
-    names = ", ".join(c.name for c, _ in todo)
-    console.print(f"[bold]{config.label}[/] on {config.task}: {config.clients} clients × {sum(seeds)} run(s) "
-                  f"({names}), {config.rounds} rounds × {local_steps(config)} steps → {out_root}")
+        return _summaries(group, out_root, {})
+    _announce(plan, out_root, console)
     t_start = time.perf_counter()
     compiled, compile_s = compiled.result() if compiled is not None else timed_compile(lower_plan(plan))
     check_fits(plan, compiled)  # before any state is made or folder written to
-
     if force and not resume:  # started over: a later --resume must not find the old run's checkpoints
-        if jax.process_index() == 0:
-            for _, f in todo:
-                shutil.rmtree(f.checkpoint_path, ignore_errors=True)
-        if jax.process_count() > 1:
-            multihost_utils.sync_global_devices("fdrl: old checkpoints removed")
-    primary = jax.process_index() == 0  # multi-host: every process computes, process 0 alone writes files
+        _drop_checkpoints(plan.todo)
     # what is opened from here (checkpoint managers, logs, writers) is closed on leaving this block, whichever
     # step fails: a resume that cannot read, an initial state too large for the device, a full disk
     with contextlib.ExitStack() as opened:
-        def checkpoints_of_todo():  # entered one by one, so that those made before a failing one are closed too
-            return [opened.enter_context(contextlib.closing(Checkpoints(f.checkpoint_path))) for _, f in todo]
+        session = _start(plan, compiled, group, opened, bool(checkpoint_every or resume), resume, tensorboard,
+                         console)
+        _run_chunks(session, checkpoint_every, progress, on_chunk)
+    return _finish(session, group, out_root, time.perf_counter() - t_start, compile_s)
 
-        checkpoints = checkpoints_of_todo() if checkpoint_every or resume else []
-        start, state = _initial_state(plan, checkpoints, resume, console)
 
-        # run 0, client 0: sparsity and buffer size (gathered to every process when the clients are sharded)
-        first = sharding.gather(lambda c: jax.tree.map(lambda x: x[0, 0], c), state.clients, plan.shardings)
-        if not primary:
-            console = Console(quiet=True)
-        records = []
-        for (c, f), s in zip(todo, seeds):
-            if primary:
-                f.path.mkdir(parents=True, exist_ok=True)
-                f.summary_path.unlink(missing_ok=True)  # a forced or resumed cell is unfinished until its new summary
-                f.write_json("config.json", _meta(c, strategy, first.agent, first.buffer, group, env))
-            records.append(opened.enter_context(CellRecord(f, s, start, primary, tensorboard)))
-        steady_s, steady_rounds = 0.0, 0
-        steps_per_round = local_steps(config) * config.clients * sum(seeds)
-        columns = [TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total} rounds"),
-                   TextColumn("{task.fields[speed]}"), TextColumn("return {task.fields[ret]}"),
-                   TimeElapsedColumn(), TimeRemainingColumn()]
-        last_saved = start
+def _summaries(group: list[Cell], out_root: str | Path, fresh: dict[str, dict]) -> list[dict]:
+    """The group's summaries in its order: those just made, and the finished cells' from their folders."""
+    return [fresh.get(c.name) or RunFolder(Path(out_root) / safe_name(c.name)).summary() for c in group]
 
-        def kept(what: str) -> str:  # which checkpoint an error leaves behind
-            return f"last {what}: round {last_saved}" if checkpoints and last_saved else "no checkpoint kept"
 
-        def save(next_round):
-            for j, ck in enumerate(checkpoints):
-                ck.save(next_round, cell_slice(state, j))
+def _announce(plan: Plan, out_root: str | Path, console: Console) -> None:
+    config, seeds = plan.todo[0][0].config, sum(c.config.seeds for c, _ in plan.todo)
+    console.print(f"[bold]{config.label}[/] on {config.task}: {config.clients} clients × {seeds} run(s) "
+                  f"({', '.join(c.name for c, _ in plan.todo)}), {config.rounds} rounds × {local_steps(config)} "
+                  f"steps → {out_root}")
 
-        with stop_requests() as requested, \
-                Progress(*columns, console=console, disable=not progress, transient=True) as bar:
-            task = bar.add_task(config.label, total=config.rounds, completed=start, speed="", ret="")
-            for chunk_start in range(start, config.rounds, chunk_rounds):
-                t0, out, interrupted = time.perf_counter(), None, False
-                oom = lambda: RunError(f"{names}: the device ran out of memory in round {chunk_start + 1} (another "
-                                       "process on it, or temporaries XLA did not count); the rounds before it are "
-                                       f"in metrics.jsonl ({kept('checkpoint')}); free the device or run fewer "
-                                       "seeds or clients at once")
-                try:
-                    with on_out_of_memory(oom):
-                        out = compiled(state, chunk_start)
-                        metrics = jax.tree.map(np.asarray, out[1])  # synchronises with the device
-                    if on_chunk is not None:
-                        on_chunk(chunk_start + min(chunk_rounds, config.rounds - chunk_start))
-                except KeyboardInterrupt:  # the chunk in flight finishes, then it is written and saved
-                    if out is None:
-                        raise
-                    metrics, interrupted = jax.tree.map(np.asarray, out[1]), True
-                state = out[0]
-                if chunk_start > start:
-                    steady_s, steady_rounds = steady_s + time.perf_counter() - t0, steady_rounds + chunk_rounds
-                n = min(chunk_rounds, config.rounds - chunk_start)
-                bad = first_non_finite(jax.tree.map(lambda x: x[:, :n], metrics))
-                n_ok = n if bad is None else bad[2]
-                for j, record in enumerate(records):
-                    for i in range(n_ok):
-                        record.add([_round_record(metrics, offsets[j] + s, i, s, chunk_start + i)
-                                    for s in range(seeds[j])])
-                    record.flush()
-                if bad is not None:
-                    name, run, i, client = bad
-                    j = int(np.searchsorted(offsets, run, side="right") - 1)
-                    raise RunError(f"{todo[j][0].name} seed {run - offsets[j]}: non-finite {name} at round "
-                                   f"{chunk_start + i + 1}, client {client}; run group stopped "
-                                   f"({kept('good checkpoint')})", code=3)
-                done = chunk_start + n
-                interrupted = interrupted or bool(requested)
-                if steady_s > 0:
-                    speed = f"{steady_rounds * steps_per_round / steady_s:,.0f} env steps/s"
-                else:
-                    speed = ""
-                ret = np.mean(records[0].per_round[-1])
-                bar.update(task, completed=done, speed=speed, ret=f"{ret:.1f}")
-                if not progress:
-                    console.print(f"round {done:4d}/{config.rounds}  return {ret:9.2f}  {speed}")
-                if interrupted and not checkpoints and not getattr(env.task, "host", False):
-                    checkpoints = checkpoints_of_todo()  # Ctrl-C always saves
-                if checkpoints and (interrupted or done - last_saved >= checkpoint_every or done == config.rounds):
-                    save(done)
-                    last_saved = done
-                if interrupted:
-                    raise Interrupted(f"interrupted after round {done}; checkpoint saved, continue with --resume"
-                                      if checkpoints else f"interrupted after round {done}; the rounds so far are "
-                                      f"in metrics.jsonl ({config.task} runs on the host: no checkpoint)",
-                                      signal.SIGTERM if signal.SIGTERM in requested else signal.SIGINT)
 
-    wall = time.perf_counter() - t_start
+def _drop_checkpoints(todo: list[tuple[Cell, RunFolder]]) -> None:
+    if jax.process_index() == 0:
+        for _, f in todo:
+            shutil.rmtree(f.checkpoint_path, ignore_errors=True)
+    if jax.process_count() > 1:
+        multihost_utils.sync_global_devices("fdrl: old checkpoints removed")
+
+
+@dataclasses.dataclass
+class _Session:
+    """One group's run under way: the round state, records and checkpoints that its chunks advance."""
+
+    plan: Plan
+    compiled: Any
+    state: Any
+    start: int  # the first round this command runs (after a resume, the checkpoint's)
+    records: list[CellRecord]
+    checkpoints: list[Checkpoints]  # empty without --checkpoint-every or --resume, until a Ctrl-C
+    open_checkpoints: Callable[[], list[Checkpoints]]
+    console: Console
+    last_saved: int
+    steady_s: float = 0.0  # wall time of the chunks after the first (which may include a warm-up)
+    steady_rounds: int = 0
+
+    @property
+    def config(self) -> Config:
+        return self.plan.todo[0][0].config
+
+    @property
+    def seeds(self) -> list[int]:
+        return [c.config.seeds for c, _ in self.plan.todo]
+
+    @property
+    def offsets(self) -> np.ndarray:  # cell j's runs are offsets[j]:offsets[j + 1] of the batched axis
+        return np.cumsum([0] + self.seeds)
+
+    @property
+    def names(self) -> str:
+        return ", ".join(c.name for c, _ in self.plan.todo)
+
+    @property
+    def steps_per_round(self) -> int:
+        return local_steps(self.config) * self.config.clients * sum(self.seeds)
+
+    def kept(self, what: str) -> str:  # which checkpoint an error leaves behind
+        return f"last {what}: round {self.last_saved}" if self.checkpoints and self.last_saved else "no checkpoint kept"
+
+    def cell_state(self, j: int) -> Any:  # cell j's runs (the whole tree, not a copy of it, for a group of one)
+        offsets = self.offsets
+        return self.state if len(self.plan.todo) == 1 else \
+            jax.tree.map(lambda x: x[offsets[j]:offsets[j + 1]], self.state)
+
+
+def _start(plan: Plan, compiled: Any, group: list[Cell], opened: contextlib.ExitStack, keep_checkpoints: bool,
+           resume: bool, tensorboard: bool, console: Console) -> _Session:
+    """Restore or make the round state; process 0 writes each cell's config.json and opens its records."""
+    def open_checkpoints():  # entered one by one, so that those made before a failing one are closed too
+        return [opened.enter_context(contextlib.closing(Checkpoints(f.checkpoint_path))) for _, f in plan.todo]
+
+    checkpoints = open_checkpoints() if keep_checkpoints else []
+    start, state = _initial_state(plan, checkpoints, resume, console)
+    # run 0, client 0: sparsity and buffer size (gathered to every process when the clients are sharded)
+    first = sharding.gather(lambda c: jax.tree.map(lambda x: x[0, 0], c), state.clients, plan.shardings)
+    primary = jax.process_index() == 0  # multi-host: every process computes, process 0 alone writes files
+    records = []
+    for c, f in plan.todo:
+        if primary:
+            f.path.mkdir(parents=True, exist_ok=True)
+            f.summary_path.unlink(missing_ok=True)  # a forced or resumed cell is unfinished until its new summary
+            f.write_json("config.json", _meta(c, plan.strategy, first.agent, first.buffer, group, plan.env))
+        records.append(opened.enter_context(CellRecord(f, c.config.seeds, start, primary, tensorboard)))
+    console = console if primary else Console(quiet=True)
+    return _Session(plan, compiled, state, start, records, checkpoints, open_checkpoints, console, start)
+
+
+def _run_chunks(s: _Session, checkpoint_every: int, progress: bool, on_chunk: Callable[[int], None] | None) -> None:
+    """Every chunk from the start: run it, record its rounds, save a checkpoint when due; a stop request
+    (Ctrl-C, SIGTERM) is honoured after the chunk in flight is recorded and saved."""
+    config = s.config
+    chunk_rounds = min(config.chunk_rounds, config.rounds)
+    columns = [TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total} rounds"),
+               TextColumn("{task.fields[speed]}"), TextColumn("return {task.fields[ret]}"),
+               TimeElapsedColumn(), TimeRemainingColumn()]
+    with stop_requests() as requested, \
+            Progress(*columns, console=s.console, disable=not progress, transient=True) as bar:
+        task = bar.add_task(config.label, total=config.rounds, completed=s.start, speed="", ret="")
+        for chunk_start in range(s.start, config.rounds, chunk_rounds):
+            n = min(chunk_rounds, config.rounds - chunk_start)
+            interrupted = _one_chunk(s, chunk_start, n, chunk_rounds, on_chunk) or bool(requested)
+            done = chunk_start + n
+            speed = f"{s.steady_rounds * s.steps_per_round / s.steady_s:,.0f} env steps/s" if s.steady_s > 0 else ""
+            ret = np.mean(s.records[0].per_round[-1])
+            bar.update(task, completed=done, speed=speed, ret=f"{ret:.1f}")
+            if not progress:
+                s.console.print(f"round {done:4d}/{config.rounds}  return {ret:9.2f}  {speed}")
+            _checkpoint(s, done, interrupted, checkpoint_every)
+            if interrupted:
+                raise Interrupted(f"interrupted after round {done}; checkpoint saved, continue with --resume"
+                                  if s.checkpoints else f"interrupted after round {done}; the rounds so far are "
+                                  f"in metrics.jsonl ({config.task} runs on the host: no checkpoint)",
+                                  signal.SIGTERM if signal.SIGTERM in requested else signal.SIGINT)
+
+
+def _one_chunk(s: _Session, chunk_start: int, n: int, chunk_rounds: int,
+               on_chunk: Callable[[int], None] | None) -> bool:
+    """Run one chunk (its `n` rounds) and record them; True when a Ctrl-C came while it ran."""
+    t0, out, interrupted = time.perf_counter(), None, False
+    oom = lambda: RunError(f"{s.names}: the device ran out of memory in round {chunk_start + 1} (another "
+                           "process on it, or temporaries XLA did not count); the rounds before it are "
+                           f"in metrics.jsonl ({s.kept('checkpoint')}); free the device or run fewer "
+                           "seeds or clients at once")
+    try:
+        with on_out_of_memory(oom):
+            out = s.compiled(s.state, chunk_start)
+            metrics = jax.tree.map(np.asarray, out[1])  # synchronises with the device
+        if on_chunk is not None:
+            on_chunk(chunk_start + n)
+    except KeyboardInterrupt:  # the chunk in flight finishes, then it is written and saved
+        if out is None:
+            raise
+        metrics, interrupted = jax.tree.map(np.asarray, out[1]), True
+    s.state = out[0]
+    if chunk_start > s.start:
+        s.steady_s, s.steady_rounds = s.steady_s + time.perf_counter() - t0, s.steady_rounds + chunk_rounds
+    _record(s, metrics, chunk_start, n)
+    return interrupted
+
+
+def _record(s: _Session, metrics: dict, chunk_start: int, n: int) -> None:
+    """Write the chunk's rounds of every cell, up to the first non-finite loss, which stops the group."""
+    offsets, seeds = s.offsets, s.seeds
+    bad = first_non_finite(jax.tree.map(lambda x: x[:, :n], metrics))
+    n_ok = n if bad is None else bad[2]
+    for j, record in enumerate(s.records):
+        for i in range(n_ok):
+            record.add([_round_record(metrics, offsets[j] + k, i, k, chunk_start + i) for k in range(seeds[j])])
+        record.flush()
+    if bad is not None:
+        name, run, i, client = bad
+        j = int(np.searchsorted(offsets, run, side="right") - 1)
+        raise RunError(f"{s.plan.todo[j][0].name} seed {run - offsets[j]}: non-finite {name} at round "
+                       f"{chunk_start + i + 1}, client {client}; run group stopped "
+                       f"({s.kept('good checkpoint')})", code=3)
+
+
+def _checkpoint(s: _Session, done: int, interrupted: bool, checkpoint_every: int) -> None:
+    """Save every cell's state after round `done` when due: every `checkpoint_every` rounds, at the end,
+    and on a stop request (Ctrl-C always saves, where the task's state can be saved)."""
+    if interrupted and not s.checkpoints and not s.plan.env.task.host:
+        s.checkpoints = s.open_checkpoints()
+    if s.checkpoints and (interrupted or done - s.last_saved >= checkpoint_every or done == s.config.rounds):
+        for j, ck in enumerate(s.checkpoints):
+            ck.save(done, s.cell_state(j))
+        s.last_saved = done
+
+
+def _finish(s: _Session, group: list[Cell], out_root: str | Path, wall: float, compile_s: float) -> list[dict]:
+    """Each cell's summary.json (written last: it marks the run finished) and its line on the console."""
     run_stats = {
         "wall_seconds": wall,
         "compile_seconds": compile_s,
-        "rounds_per_second": steady_rounds / steady_s if steady_s > 0 else None,
-        "client_updates_per_second": steady_rounds * steps_per_round / steady_s if steady_s > 0 else None,
-        "batched_runs": sum(seeds),
-        "devices": plan_devices(plan),  # that the clients were sharded over
-        "resumed_at_round": start or None,
+        "rounds_per_second": s.steady_rounds / s.steady_s if s.steady_s > 0 else None,
+        "client_updates_per_second": s.steady_rounds * s.steps_per_round / s.steady_s if s.steady_s > 0 else None,
+        "batched_runs": sum(s.seeds),
+        "devices": plan_devices(s.plan),  # that the clients were sharded over
+        "resumed_at_round": s.start or None,
         "device": str(jax.devices()[0].device_kind),
     }
-    summaries = []
-    for (c, f), record in zip(todo, records):
-        summary = record.summary(c.config, run_stats)
-        summaries.append(summary)
+    fresh = {}
+    for (c, f), record in zip(s.plan.todo, s.records):
+        summary = fresh[c.name] = record.summary(c.config, run_stats)
         std = f" ± {summary['final_return_std']:.2f}" if c.config.seeds > 1 else ""
-        console.print(f"[bold]{c.name}[/] final return (mean of the last {summary['final_window']} rounds): "
-                      f"{summary['final_return_mean']:.2f}{std}   wall {wall:.1f} s (compile {compile_s:.1f} s) → {f.path}")
-    fresh = {c.name: summary for (c, _), summary in zip(todo, summaries)}
-    return [fresh.get(c.name) or RunFolder(Path(out_root) / safe_name(c.name)).summary() for c in group]
+        s.console.print(f"[bold]{c.name}[/] final return (mean of the last {summary['final_window']} rounds): "
+                        f"{summary['final_return_mean']:.2f}{std}   wall {wall:.1f} s (compile {compile_s:.1f} s) "
+                        f"→ {f.path}")
+    return _summaries(group, out_root, fresh)
 
 
 def run_cells(cells: list[Cell], out_root: str | Path, compile_workers: int | None = None,
@@ -646,7 +706,7 @@ def run_cells(cells: list[Cell], out_root: str | Path, compile_workers: int | No
         futures = {id(p): pool.submit(timed_compile, lower_plan(p)) for p in to_compile}  # traced here, in turn
         for group, plan in planned:
             if plan is None:  # every cell finished
-                summaries += [RunFolder(Path(out_root) / safe_name(c.name)).summary() for c in group]
+                summaries += _summaries(group, out_root, {})
                 continue
             try:
                 summaries += run_group(group, out_root, plan=plan, compiled=futures[id(plan)], **kw)

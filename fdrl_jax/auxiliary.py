@@ -1,5 +1,5 @@
 """The auxiliary model (AM): regulates the actor's loss through a meta-gradient (paper Eq. 4-9,
-design.md §2.2). Called at every actor-update step, after the regular actor step."""
+docs/design.md §2.2). Called at every actor-update step, after the regular actor step."""
 from __future__ import annotations
 
 import jax
@@ -47,7 +47,7 @@ def aux_loss(
 
 
 def update_aux(td3: TD3, agent: AgentState, batch: Batch, aux_batch: Batch, key: jax.Array) -> tuple[AgentState, dict]:
-    """Steps 2-6 of design.md §2.2: J1, the meta-gradient of L1 + L2 (Adam on the auxiliary model),
+    """Steps 2-6 of docs/design.md §2.2: J1, the meta-gradient of L1 + L2 (Adam on the auxiliary model),
     and the actor keeping theta-bar_mu (computed with the auxiliary model before its update)."""
     j1 = jax.lax.stop_gradient(
         actor_loss(td3, agent.actor.params, agent.actor.masks, agent.critic.variables, aux_batch.obs)

@@ -85,15 +85,43 @@ def drop_grow_agent(agent: AgentState, key: jax.Array, fraction: jax.Array) -> A
 
 
 def make_client_update(config: Config, env: DynamicEnv, strategy: Strategy) -> ClientFns:
-    t_cfg, s_cfg = config.td3, config.sparse
     td3 = make_td3(config, env.obs_dim, env.act_dim, env.max_action)
     n_local = local_steps(config)
-    total_steps = config.rounds * n_local
-    capacity = buffer_capacity(config)
-    warmup, delay = t_cfg.warmup_steps, t_cfg.policy_delay
-    interval = s_cfg.topology_interval
+    s_cfg = config.sparse
     topology_on = config.st and s_cfg.sparsity > 0 and s_cfg.drop_fraction > 0
-    max_a = env.max_action
+    env_and_learn = _make_env_and_learn(config, env, td3, _make_learn(config, strategy, td3))
+    next_topology_step, topology = _make_topology(config)
+    segments = _make_segments(n_local, env_and_learn, next_topology_step, topology)
+
+    def step(client: ClientState, t: jax.Array, reset_axis: str | None = None) -> tuple[ClientState, dict]:
+        """One env step, (after warm-up) one gradient update, and drop/grow where it is due. `t`: global
+        env-step index (unbatched). `local_phase` runs the same steps, with drop/grow between segments.
+        `reset_axis`: see `DynamicEnv.step`."""
+        client, metrics, k_learn = env_and_learn(client, t, reset_axis)
+        if topology_on:
+            client = jax.lax.cond(next_topology_step(t) == t, lambda c: topology(c, t, k_learn), lambda c: c, client)
+        return client, metrics
+
+    def local_phase(client: ClientState, t0: jax.Array, reset_axis: str | None = None
+                    ) -> tuple[ClientState, dict]:
+        """N_c local steps from global step t0 (a `lax.scan`, or `segments` with drop/grow); metrics
+        averaged over the steps. `reset_axis`: see `DynamicEnv.step`."""
+        if topology_on:
+            client, per_step = segments(client, t0, reset_axis)
+        else:
+            client, per_step = jax.lax.scan(lambda c, t: step(c, t, reset_axis), client, t0 + jnp.arange(n_local))
+        out = {}
+        for name in METRIC_NAMES:
+            n = jnp.sum(per_step[name + "_n"])
+            out[name] = jnp.sum(per_step[name] * per_step[name + "_n"]) / jnp.maximum(n, 1.0)
+            out[name + "_n"] = n
+        return client, out
+
+    return ClientFns(td3, _make_init(config, env, strategy, td3), step, local_phase)
+
+
+def _make_init(config: Config, env: DynamicEnv, strategy: Strategy, td3: TD3) -> Callable[..., ClientState]:
+    capacity, t_cfg = buffer_capacity(config), config.td3
 
     def init(weight_key: jax.Array, client_key: jax.Array, centre_key: jax.Array, obs_noise=None) -> ClientState:
         """`obs_noise`: this run's psi, for an env with `noise_leaf` (else the env's constant is used)."""
@@ -109,12 +137,20 @@ def make_client_update(config: Config, env: DynamicEnv, strategy: Strategy) -> C
             buffer=replay_init(capacity, env.obs_dim, env.act_dim, jnp.dtype(t_cfg.buffer_dtype)),
             env=env_state,
             # host tasks evaluate on an environment of their own; JAX tasks only need its structure here
-            eval_env=env.reset(k_eval, centre) if getattr(env.task, "host", False) else env_state,
+            eval_env=env.reset(k_eval, centre) if env.task.host else env_state,
             centre=centre,
             fed=strategy.init_client(agent),
             key=k_state,
             episode_return=jnp.zeros(()),
         )
+
+    return init
+
+
+def _make_learn(config: Config, strategy: Strategy, td3: TD3) -> Callable:
+    """One gradient update of the critics, and every `policy_delay`-th one of the actor (with AM's step
+    and the strategy's hooks) and the targets."""
+    t_cfg = config.td3
 
     def learn(agent: AgentState, buffer: ReplayBuffer, fed, key, u, metrics):
         k_b, k_aux_b, k_c, k_aux, _ = jax.random.split(key, 5)  # the fifth is drop/grow's (topology)
@@ -136,7 +172,15 @@ def make_client_update(config: Config, env: DynamicEnv, strategy: Strategy) -> C
                 fed = strategy.after_actor(fed, td3, agent, batch)
             return update_targets(td3, agent), fed, _record(metrics, info)
 
-        return jax.lax.cond((u + 1) % delay == 0, actor_phase, lambda o: o, (agent, fed, metrics))
+        return jax.lax.cond((u + 1) % t_cfg.policy_delay == 0, actor_phase, lambda o: o, (agent, fed, metrics))
+
+    return learn
+
+
+def _make_topology(config: Config) -> tuple[Callable, Callable]:
+    """(the next step that drop/grow follows, drop/grow of a client after that step)."""
+    s_cfg, warmup, interval = config.sparse, config.td3.warmup_steps, config.sparse.topology_interval
+    total_steps = config.rounds * local_steps(config)
 
     def next_topology_step(t):
         """The first global step at or after t that drop/grow follows (every topology_interval-th update)."""
@@ -149,14 +193,11 @@ def make_client_update(config: Config, env: DynamicEnv, strategy: Strategy) -> C
         fraction = sparse.drop_fraction_at(s_cfg.drop_fraction, s_cfg.drop_schedule, t - warmup, total_steps - warmup)
         return client.replace(agent=drop_grow_agent(client.agent, k_dg, fraction))
 
-    def step(client: ClientState, t: jax.Array, reset_axis: str | None = None) -> tuple[ClientState, dict]:
-        """One env step, (after warm-up) one gradient update, and drop/grow where it is due. `t`: global
-        env-step index (unbatched). `local_phase` runs the same steps, with drop/grow between segments.
-        `reset_axis`: see `DynamicEnv.step`."""
-        client, metrics, k_learn = env_and_learn(client, t, reset_axis)
-        if topology_on:
-            client = jax.lax.cond(next_topology_step(t) == t, lambda c: topology(c, t, k_learn), lambda c: c, client)
-        return client, metrics
+    return next_topology_step, topology
+
+
+def _make_env_and_learn(config: Config, env: DynamicEnv, td3: TD3, learn: Callable) -> Callable:
+    t_cfg, warmup, max_a = config.td3, config.td3.warmup_steps, env.max_action
 
     def env_and_learn(client: ClientState, t: jax.Array, reset_axis: str | None
                       ) -> tuple[ClientState, dict, jax.Array]:
@@ -195,6 +236,11 @@ def make_client_update(config: Config, env: DynamicEnv, strategy: Strategy) -> C
         )
         return client, metrics, k_learn
 
+    return env_and_learn
+
+
+def _make_segments(n_local: int, env_and_learn: Callable, next_topology_step: Callable,
+                   topology: Callable) -> Callable:
     def segments(client: ClientState, t0: jax.Array, reset_axis: str | None) -> tuple[ClientState, dict]:
         """The steps t0 .. t0 + N_c - 1 as `step` runs them, in segments that each end at a drop/grow step
         (or the phase's end), with drop/grow's conditional between segments instead of in every step.
@@ -220,19 +266,4 @@ def make_client_update(config: Config, env: DynamicEnv, strategy: Strategy) -> C
         client, _, per_step, _ = jax.lax.while_loop(lambda c: c[1] < t_end, segment, carry)
         return client, per_step
 
-    def local_phase(client: ClientState, t0: jax.Array, reset_axis: str | None = None
-                    ) -> tuple[ClientState, dict]:
-        """N_c local steps from global step t0 (a `lax.scan`, or `segments` with drop/grow); metrics
-        averaged over the steps. `reset_axis`: see `DynamicEnv.step`."""
-        if topology_on:
-            client, per_step = segments(client, t0, reset_axis)
-        else:
-            client, per_step = jax.lax.scan(lambda c, t: step(c, t, reset_axis), client, t0 + jnp.arange(n_local))
-        out = {}
-        for name in METRIC_NAMES:
-            n = jnp.sum(per_step[name + "_n"])
-            out[name] = jnp.sum(per_step[name] * per_step[name + "_n"]) / jnp.maximum(n, 1.0)
-            out[name + "_n"] = n
-        return client, out
-
-    return ClientFns(td3, init, step, local_phase)
+    return segments

@@ -46,7 +46,7 @@ class TD3Config:
 
 @dataclass(frozen=True)
 class SparseConfig:
-    """Sparse training (ST), design.md §2.3. Active only when the run's `st` switch is on."""
+    """Sparse training (ST), docs/design.md §2.3. Active only when the run's `st` switch is on."""
 
     sparsity: float = 0.5  # S; ER with xi = (1 - S) * hidden / 2
     topology_interval: int = 1000  # gradient steps between drop/grow
@@ -58,12 +58,12 @@ class SparseConfig:
 
 @dataclass(frozen=True)
 class AuxConfig:
-    """Auxiliary model (AM), paper Eq. 4-9, design.md §2.2. Active only when the run's `am` switch is on."""
+    """Auxiliary model (AM), paper Eq. 4-9, docs/design.md §2.2. Active only when the run's `am` switch is on."""
 
     lr: float = 3e-4
     # alpha_aux of the differentiable actor step; None = AUX_STEP_FRACTION x the actor's lr. The step is plain
-    # gradient ascent on the aux model's value (return scale), not an Adam step: at the actor's lr itself,
-    # AM+QAvg fell to -759 +- 143 on Pendulum against QAvg's -260 +- 72 (5 seeds); at a tenth it helps.
+    # gradient ascent on the aux model's value (return scale), not an Adam step, so it wants a smaller size
+    # than Adam's learning rate (docs/design.md §2.2; the ablation behind it is in RESULTS.md)
     step_size: float | None = None
     l1: str = "td"  # td (aux model's own TD loss) | literal (Eq. 7 as printed: zero gradient for the aux model)
 
@@ -86,14 +86,14 @@ class EnvConfig:
 
 @dataclass(frozen=True)
 class QAvgConfig:
-    """QAvg's options (baselines.md)."""
+    """QAvg's options (docs/baselines.md)."""
 
     reset_buffers: bool = False  # empty every client's replay buffer after each round, as Jin et al.'s code does
 
 
 @dataclass(frozen=True)
 class FedKLConfig:
-    """FedKL's penalties (baselines.md). Deterministic actor read as N(mu, (policy_std * max_action)^2)."""
+    """FedKL's penalties (docs/baselines.md). Deterministic actor read as N(mu, (policy_std * max_action)^2)."""
 
     policy_std: float = 0.1
     kl_target: float = 2e-4  # for KL(mu_old, mu)
@@ -105,7 +105,7 @@ class FedKLConfig:
 
 @dataclass(frozen=True)
 class FRDConfig:
-    """FRD's policy distillation on a public state set (baselines.md)."""
+    """FRD's policy distillation on a public state set (docs/baselines.md)."""
 
     public_states: int = 5000  # states of a random policy in the nominal environment
     distill_steps: int = 10  # Adam steps per round after the averaged actions arrive
@@ -115,7 +115,7 @@ class FRDConfig:
 
 @dataclass(frozen=True)
 class SCCDConfig:
-    """SCCD's collaborative distillation of split critics (baselines.md)."""
+    """SCCD's collaborative distillation of split critics (docs/baselines.md)."""
 
     td_weight: float | None = None  # p of p * TD + (1 - p) * MSE; None = 0.2 on LunarLander, else 0.1
     critic_steps: int = 20  # client critic steps after each download
@@ -129,7 +129,7 @@ class SCCDConfig:
 
 @dataclass(frozen=True)
 class AFedPGConfig:
-    """AFedPG's server steps (baselines.md)."""
+    """AFedPG's server steps (docs/baselines.md)."""
 
     eta: float = 0.0  # server step size; 0 = the median norm of the first round's updates
     eta_decay: float = 1.0  # per round
@@ -235,7 +235,8 @@ def _check_ints(obj: Any, prefix: str = "") -> None:
 
 
 def validate(config: Config) -> Config:
-    """Check every field; return the config with the method label normalised."""
+    """Check every field; return the config with the method label normalised and the task's defaults
+    (rounds, TD3 settings, AM's step size, SCCD's TD weight) filled in."""
     import envs  # local: envs imports nothing from here
 
     _check_finite(config)
@@ -247,26 +248,43 @@ def validate(config: Config) -> Config:
     resolved = {n: task_td3.get(n, TD3_DEFAULTS[n]) for n in TD3_DEFAULTS if getattr(config.td3, n) is None}
     config = config.replace(td3=dataclasses.replace(config.td3, **resolved),
                             rounds=default_rounds if config.rounds is None else config.rounds)
+    config = _with_method_switches(config)
+    _check_schedule(config)
+    _check_td3(config.td3)
+    _check_sparse(config.sparse)
+    if config.aux.step_size is None:
+        config = config.replace(aux=dataclasses.replace(config.aux, step_size=AUX_STEP_FRACTION * config.td3.actor_lr))
+    _check_aux(config.aux)
+    _check_env(config.env, config.task)
+    if config.sccd.td_weight is None:
+        td_weight = SCCD_TD_WEIGHT.get(config.task, 0.1)
+        config = config.replace(sccd=dataclasses.replace(config.sccd, td_weight=td_weight))
+    _check_methods(config)
+    return config
+
+
+def _with_method_switches(config: Config) -> Config:
+    """The method label (Ours+QAvg, ST+FedKL, ...) split into its base method and the st/am switches."""
     base, st, am = parse_method(config.method)
     for name, from_label in (("st", st), ("am", am)):
         explicit = getattr(config, name)
         _check(from_label is None or explicit is None or explicit == from_label, name,
                f"set {'on' if explicit else 'off'}, which conflicts with method {config.method!r};"
                " use a bare method name with the switches, or a label without them")
-    config = config.replace(
-        method=base,
-        st=bool(config.st) if st is None else st,
-        am=bool(config.am) if am is None else am,
-    )
-    _check(config.clients >= 1, "clients", f"got {config.clients}; must be an integer >= 1")
-    _check(config.rounds >= 1, "rounds", f"got {config.rounds}; must be an integer >= 1")
-    _check(config.seeds >= 1, "seeds", f"got {config.seeds}; must be an integer >= 1")
-    _check(config.chunk_rounds >= 1, "chunk_rounds", f"got {config.chunk_rounds}; must be an integer >= 1")
+    return config.replace(method=base, st=bool(config.st) if st is None else st,
+                          am=bool(config.am) if am is None else am)
+
+
+def _check_schedule(config: Config) -> None:
+    for name in ("clients", "rounds", "seeds", "chunk_rounds"):
+        _check(getattr(config, name) >= 1, name, f"got {getattr(config, name)}; must be an integer >= 1")
     if config.local_steps is not None:
         _check(config.local_steps >= 1, "local_steps", f"got {config.local_steps}; must be an integer >= 1")
     _check(config.rounds * local_steps(config) < INT_LIMIT, "rounds",
            f"got {config.rounds} rounds x {local_steps(config)} local steps; a client's env steps must be < 2**31")
-    t = config.td3
+
+
+def _check_td3(t: TD3Config) -> None:
     _check(1 <= t.hidden and t.hidden**2 < INT_LIMIT, "td3.hidden",
            f"got {t.hidden}; must be an integer in [1, 46340] (a layer's hidden x hidden weights are indexed in int32)")
     _check(t.batch_size >= 1, "td3.batch_size", f"got {t.batch_size}; must be an integer >= 1")
@@ -276,25 +294,29 @@ def validate(config: Config) -> Config:
     _check(0 < t.tau <= 1, "td3.tau", f"got {t.tau}; must be in (0, 1]")
     for name in ("policy_noise", "noise_clip", "exploration_noise"):
         _check(getattr(t, name) >= 0, f"td3.{name}", f"got {getattr(t, name)}; must be >= 0")
-    _check(t.policy_delay >= 1, "td3.policy_delay", f"got {t.policy_delay}; must be an integer >= 1")
-    _check(t.warmup_steps >= 1, "td3.warmup_steps", f"got {t.warmup_steps}; must be an integer >= 1")
-    _check(t.buffer_size >= 1, "td3.buffer_size", f"got {t.buffer_size}; must be an integer >= 1")
+    for name in ("policy_delay", "warmup_steps", "buffer_size"):
+        _check(getattr(t, name) >= 1, f"td3.{name}", f"got {getattr(t, name)}; must be an integer >= 1")
     _choice(t.buffer_dtype, "td3.buffer_dtype", BUFFER_DTYPES)
-    s = config.sparse
+
+
+def _check_sparse(s: SparseConfig) -> None:
     _check(0 <= s.sparsity < 1, "sparse.sparsity", f"got {s.sparsity}; must be in [0, 1)")
     _check(s.topology_interval >= 1, "sparse.topology_interval", f"got {s.topology_interval}; must be an integer >= 1")
     _check(0 <= s.drop_fraction <= 1, "sparse.drop_fraction", f"got {s.drop_fraction}; must be in [0, 1]")
     _choice(s.drop_schedule, "sparse.drop_schedule", ("constant", "cosine"))
     _choice(s.prune, "sparse.prune", ("layer", "global"))
     _choice(s.average, "sparse.average", ("mean", "holders"))
-    a = config.aux
+
+
+def _check_aux(a: AuxConfig) -> None:
     _check(a.lr > 0, "aux.lr", f"got {a.lr}; must be > 0")
-    if a.step_size is None:
-        config = config.replace(aux=dataclasses.replace(a, step_size=AUX_STEP_FRACTION * t.actor_lr))
-    a = config.aux
     _check(a.step_size >= 0, "aux.step_size", f"got {a.step_size}; must be >= 0")
     _choice(a.l1, "aux.l1", ("td", "literal"))
-    e = config.env
+
+
+def _check_env(e: EnvConfig, task: str) -> None:
+    import envs
+
     _check(0 <= e.spread < 1, "env.spread", f"got {e.spread}; must be in [0, 1)")
     _check(e.fluctuation >= 0, "env.fluctuation", f"got {e.fluctuation}; must be >= 0")
     _check(e.eval_episodes >= 1, "env.eval_episodes", f"got {e.eval_episodes}; must be an integer >= 1")
@@ -304,22 +326,27 @@ def validate(config: Config) -> Config:
     _check(e.noise_mode == "append" or e.noise_features == 0, "env.noise_features",
            f"got {e.noise_features}; only used with env.noise_mode append")
     _choice(e.backend, "env.backend", ("auto", *envs.BACKENDS))
-    k = config.fedkl
+    if e.physics not in ("auto", "none"):
+        names = [p.strip() for p in e.physics.split(",")]
+        allowed = sorted(envs.TASKS[task].nominal) if task in envs.TASKS else []
+        bad = [p for p in names if p not in allowed]
+        _check(not bad, "env.physics", f"got {bad[0] if bad else ''!r} for {task}; allowed: auto, none, or a comma"
+               f" list of {', '.join(allowed) if allowed else '(this task has no physical parameters)'}")
+
+
+def _check_methods(config: Config) -> None:
+    """The options of the baselines (each read only by its own method, all checked)."""
+    k, g, d, c = config.fedkl, config.afedpg, config.frd, config.sccd
     for name in ("policy_std", "kl_target", "global_target", "beta", "sigma"):
         _check(getattr(k, name) > 0, f"fedkl.{name}", f"got {getattr(k, name)}; must be > 0")
     _check(k.beta <= 20 and k.sigma <= 20, "fedkl.beta" if k.beta > 20 else "fedkl.sigma", "must be <= 20 (the clamp)")
-    g = config.afedpg
+    _check(k.snapshot_interval >= 1, "fedkl.snapshot_interval", f"got {k.snapshot_interval}; must be an integer >= 1")
     _check(g.eta >= 0, "afedpg.eta", f"got {g.eta}; must be >= 0 (0 = calibrate)")
     _check(0 < g.eta_decay <= 1, "afedpg.eta_decay", f"got {g.eta_decay}; must be in (0, 1]")
     _check(g.jitter >= 0, "afedpg.jitter", f"got {g.jitter}; must be >= 0")
-    d = config.frd
     for name in ("public_states", "distill_steps", "distill_batch"):
         _check(getattr(d, name) >= 1, f"frd.{name}", f"got {getattr(d, name)}; must be an integer >= 1")
     _check(d.coef > 0, "frd.coef", f"got {d.coef}; must be > 0")
-    c = config.sccd
-    if c.td_weight is None:
-        config = config.replace(sccd=dataclasses.replace(c, td_weight=SCCD_TD_WEIGHT.get(config.task, 0.1)))
-        c = config.sccd
     _check(0 <= c.td_weight <= 1, "sccd.td_weight", f"got {c.td_weight}; must be in [0, 1]")
     for name in ("critic_steps", "pseudo_samples", "distill_epochs"):
         _check(getattr(c, name) >= 1, f"sccd.{name}", f"got {getattr(c, name)}; must be an integer >= 1")
@@ -329,14 +356,6 @@ def validate(config: Config) -> Config:
     _check(c.distill_weight_decay >= 0, "sccd.distill_weight_decay", f"got {c.distill_weight_decay}; must be >= 0")
     _check(0 <= c.late_actor_fraction <= 1, "sccd.late_actor_fraction",
            f"got {c.late_actor_fraction}; must be in [0, 1]")
-    _check(k.snapshot_interval >= 1, "fedkl.snapshot_interval", f"got {k.snapshot_interval}; must be an integer >= 1")
-    if e.physics not in ("auto", "none"):
-        names = [p.strip() for p in e.physics.split(",")]
-        allowed = sorted(envs.TASKS[config.task].nominal) if config.task in envs.TASKS else []
-        bad = [p for p in names if p not in allowed]
-        _check(not bad, "env.physics", f"got {bad[0] if bad else ''!r} for {config.task}; allowed: auto, none, or a comma"
-               f" list of {', '.join(allowed) if allowed else '(this task has no physical parameters)'}")
-    return config
 
 
 def local_steps(config: Config) -> int:

@@ -1,4 +1,4 @@
-"""Evaluation of a deterministic actor on one client's environment (design.md §2.4)."""
+"""Evaluation of a deterministic actor on one client's environment (docs/design.md §2.4)."""
 from __future__ import annotations
 
 import jax

@@ -47,7 +47,3 @@ def replay_sample(buffer: ReplayBuffer, key: jax.Array, batch_size: int) -> Batc
     """Uniform sample with replacement among the valid entries (the buffer must hold at least one)."""
     idx = jax.random.randint(key, (batch_size,), 0, jnp.maximum(buffer.size, 1))
     return jax.tree.map(lambda d: d[idx].astype(jnp.float32), buffer.data)
-
-
-def replay_bytes(buffer: ReplayBuffer) -> int:
-    return sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(buffer.data))

@@ -1,4 +1,4 @@
-"""The federated round as one compiled step (design.md §1, §3).
+"""The federated round as one compiled step (docs/design.md §1, §3).
 
 `make_round_fn(config, env, strategy)` returns a pure `round_fn(state, round_index) -> (state, metrics)`
 that, for all clients at once (vmapped leading axis), runs N_c local env steps with one update each,
@@ -24,6 +24,7 @@ from fdrl_jax.client import ClientFns, ClientState, make_client_update
 from fdrl_jax.communication import payload_bytes
 from fdrl_jax.config import Config, local_steps
 from fdrl_jax.evaluation import evaluate
+from fdrl_jax.sharding import CLIENTS
 from fdrl_jax.strategies.base import Strategy
 
 
@@ -45,21 +46,18 @@ class Federation(NamedTuple):
     runs_init: Callable[..., FedState]
 
 
-# The name of every per-client vmap (`vmap_flat`), which the shared reset conditional's `lax.psum` needs.
-# JAX keys its trace caches on the named axes in scope, so a name on one vmap and not on another would
-# trace MJX's inner jits (envs/mujoco.py) once more for each (1.5 s per trace of a MuJoCo round on CPU).
-CLIENTS_AXIS = "clients"
-
-
+# Every per-client vmap (`vmap_flat`) is named `CLIENTS`, which the shared reset conditional's `lax.psum`
+# needs: JAX keys its trace caches on the named axes in scope, so a name on one vmap and not on another
+# would trace MJX's inner jits (envs/mujoco.py) once more for each.
 def vmap_flat(fn: Callable, in_axes: tuple, lead: int) -> Callable:
     """`fn` vmapped over the `lead` leading axes of its batched arguments (in_axes 0), as ONE vmap over
-    their flattened product, named `CLIENTS_AXIS`, outputs reshaped back. Nested vmaps batch `fn`'s jaxpr
+    their flattened product, named `CLIENTS`, outputs reshaped back. Nested vmaps batch `fn`'s jaxpr
     (its while loops: MJX's solver, the local phase's segments) once per level; flattened, the runs x
     clients round traces in about 60% of the time. The reshapes are free on one device; a clients axis
     sharded over devices cannot be merged with the runs axis in front of it, so the sharded round keeps
     nested vmaps."""
     if lead == 1:
-        return jax.vmap(fn, in_axes=in_axes, axis_name=CLIENTS_AXIS)
+        return jax.vmap(fn, in_axes=in_axes, axis_name=CLIENTS)
 
     def flat_fn(*args):
         batched = [a for a, ax in zip(args, in_axes) if ax == 0]
@@ -67,7 +65,7 @@ def vmap_flat(fn: Callable, in_axes: tuple, lead: int) -> Callable:
         n = math.prod(shape)
         flat = lambda x: x.reshape((n,) + x.shape[lead:])
         args = [jax.tree.map(flat, a) if ax == 0 else a for a, ax in zip(args, in_axes)]
-        out = jax.vmap(fn, in_axes=in_axes, axis_name=CLIENTS_AXIS)(*args)
+        out = jax.vmap(fn, in_axes=in_axes, axis_name=CLIENTS)(*args)
         return jax.tree.map(lambda x: x.reshape(shape + x.shape[1:]), out)
 
     return flat_fn
@@ -76,7 +74,7 @@ def vmap_flat(fn: Callable, in_axes: tuple, lead: int) -> Callable:
 def flat_local_phase(client: ClientFns, lead: int) -> Callable:
     """`client.local_phase` over `lead` leading axes as one vmap, whose clients skip the MJX tasks'
     resets together on steps where none of them is done (`DynamicEnv.step`'s `reset_axis`)."""
-    return vmap_flat(functools.partial(client.local_phase, reset_axis=CLIENTS_AXIS), (0, None), lead)
+    return vmap_flat(functools.partial(client.local_phase, reset_axis=CLIENTS), (0, None), lead)
 
 
 def make_federation(config: Config, env: DynamicEnv, strategy: Strategy) -> Federation:
@@ -108,23 +106,7 @@ def make_federation(config: Config, env: DynamicEnv, strategy: Strategy) -> Fede
         clients = jax.vmap(strategy.init_clients)(clients)
         return FedState(clients, jax.vmap(strategy.init_server)(clients), k_run)
 
-    def exchange(clients: ClientState, server):
-        """One run's upload, aggregation (+ ST's pruning), broadcast and download; the actors to evaluate."""
-        payloads = jax.vmap(strategy.upload, in_axes=(0, None))(clients, server)
-        server, global_payload = strategy.aggregate(server, payloads, strategy.weights(clients))
-        server, global_payload = strategy.commit(server, global_payload, payloads)
-        clients = jax.vmap(strategy.download, in_axes=(0, None, None))(clients, global_payload, server)
-        if strategy.after_download is not None:
-            clients = jax.vmap(strategy.after_download, in_axes=(0, None, None))(clients, global_payload, server)
-        up_dense, up_sparse = jax.vmap(payload_bytes)(payloads)
-        down_dense, down_sparse = payload_bytes(global_payload)
-        comm = {
-            "upload_bytes_dense": up_dense,
-            "upload_bytes_sparse": up_sparse,
-            "download_bytes_dense": jnp.broadcast_to(down_dense, (k,)),
-            "download_bytes_sparse": jnp.broadcast_to(down_sparse, (k,)),
-        }
-        return clients, server, strategy.eval_actor(server, clients), comm
+    exchange = _make_exchange(strategy, k)
 
     def eval_one(actor, centre, key, like):
         return evaluate(client.td3, env, actor, centre, key, config.env.eval_episodes, like)
@@ -149,6 +131,28 @@ def make_federation(config: Config, env: DynamicEnv, strategy: Strategy) -> Fede
         return round_fn
 
     return Federation(client, init, make_round(1, shared_reset=False), make_round(2, shared_reset=True), runs_init)
+
+
+def _make_exchange(strategy: Strategy, k: int) -> Callable:
+    def exchange(clients: ClientState, server):
+        """One run's upload, aggregation (+ ST's pruning), broadcast and download; the actors to evaluate."""
+        payloads = jax.vmap(strategy.upload, in_axes=(0, None))(clients, server)
+        server, global_payload = strategy.aggregate(server, payloads, strategy.weights(clients))
+        server, global_payload = strategy.commit(server, global_payload, payloads)
+        clients = jax.vmap(strategy.download, in_axes=(0, None, None))(clients, global_payload, server)
+        if strategy.after_download is not None:
+            clients = jax.vmap(strategy.after_download, in_axes=(0, None, None))(clients, global_payload, server)
+        up_dense, up_sparse = jax.vmap(payload_bytes)(payloads)
+        down_dense, down_sparse = payload_bytes(global_payload)
+        comm = {
+            "upload_bytes_dense": up_dense,
+            "upload_bytes_sparse": up_sparse,
+            "download_bytes_dense": jnp.broadcast_to(down_dense, (k,)),
+            "download_bytes_sparse": jnp.broadcast_to(down_sparse, (k,)),
+        }
+        return clients, server, strategy.eval_actor(server, clients), comm
+
+    return exchange
 
 
 def make_round_fn(config: Config, env: DynamicEnv, strategy: Strategy):

@@ -1,5 +1,5 @@
 """Clients sharded over devices: a one-axis `Mesh` ("clients") over every device of every process, and the
-`NamedSharding`s that put each client's state on one device (design.md §3: SPMD, no home-made transport).
+`NamedSharding`s that put each client's state on one device (docs/design.md §3: SPMD, no home-made transport).
 
 The round function is unchanged: it is jitted with these shardings on its input and output, and XLA's
 sharding propagation turns the clients-axis reductions of aggregation into all-reduces over the mesh
@@ -18,7 +18,7 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-CLIENTS = "clients"
+CLIENTS = "clients"  # the clients' axis: the device mesh's, and the axis_name of their vmap
 
 
 class ShardingError(ValueError):

@@ -1,4 +1,4 @@
-"""Sparse-training operations as pure functions (design.md §2.3).
+"""Sparse-training operations as pure functions (docs/design.md §2.3).
 
 A *layer* is the trailing (n_in, n_out) matrix of a kernel leaf; leading axes (stacked critics) are
 independent layers. Masks are boolean leaves of the Flax "masks" collection, one per kernel, same shape.

@@ -1,4 +1,4 @@
-"""TD3 for one client (paper Eq. 1-3, design.md §2.1) over sparse networks.
+"""TD3 for one client (paper Eq. 1-3, docs/design.md §2.1) over sparse networks.
 
 Everything here is written for one client and one batch; the round vmaps it over clients.
 """

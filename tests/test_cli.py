@@ -101,12 +101,12 @@ def test_out_on_a_file_system_that_refuses_writes_exits_2(capsys):
 
 
 def test_a_write_that_fails_mid_run_ends_in_one_line(tmp_path, monkeypatch, capsys):
-    from experiments import store
+    from experiments import run_folder
 
     def full(self, name, data):
         raise OSError(28, "No space left on device", str(self.path / name))
 
-    monkeypatch.setattr(store.RunFolder, "write_json", full)
+    monkeypatch.setattr(run_folder.RunFolder, "write_json", full)
     argv = ["run", "--out", str(tmp_path), "--name", "r", *TINY_ARGV, "--no-progress"]
     assert main(argv) == 2
     err = capsys.readouterr().err

@@ -6,7 +6,7 @@ import envs
 import numpy as np
 import pytest
 
-from experiments import memory, runner
+from experiments import device_memory, runner
 from experiments.cli import main
 from experiments.grid import load_grid
 from experiments.presets import table_cells
@@ -109,13 +109,13 @@ def test_resumed_run_equals_the_uninterrupted_one_exactly(tmp_path, monkeypatch,
                                          ("../x", "%2E%2E%2Fx"), (".hidden", "%2Ehidden"), ("a..b", "a..b"),
                                          ("ä", "ä"), ("a b", "a%20b"), ("50%", "50%25"), ("a_b", "a_b")])
 def test_a_run_name_is_one_visible_folder_under_out(name, folder):
-    from experiments.store import safe_name
+    from experiments.run_folder import safe_name
 
     assert safe_name(name) == folder
 
 
 def test_distinct_run_names_never_share_a_folder():
-    from experiments.store import safe_name
+    from experiments.run_folder import safe_name
 
     names = ["ä", "ö", "_", "%", "%25", "a/b", "a_b", "a%2Fb", ".x", "%2Ex", "..", "_.", "a b", "a\tb", "\x00", "\u00e9", "e\u0301"]
     assert len({safe_name(n) for n in names}) == len(set(names))
@@ -289,7 +289,7 @@ def test_bench_reports_a_client_count_too_large_for_the_device_and_skips_larger_
     from experiments import bench
 
     limits = iter([None, 1])  # K = 2 fits (no limit known); K = 20 meets a 1-byte device
-    monkeypatch.setattr(memory, "device_memory_limit", lambda: next(limits))
+    monkeypatch.setattr(device_memory, "device_memory_limit", lambda: next(limits))
     # the FLOP model (test_flop_model_...) compiles every piece of the update; here it is a stand-in
     monkeypatch.setattr(bench, "update_cost", lambda config, env: {"flops": 2.0e6, "bytes": 3.0e5})
     out = tmp_path / "bench.json"
@@ -342,7 +342,7 @@ def test_flop_model_matches_hand_count_and_roofline_bound():
 def test_profile_times_every_piece_of_the_model_and_each_piece_does_its_work():
     import jax
     import numpy as np
-    from experiments.profile import profile_pieces, profile_table
+    from experiments.bench_pieces import profile_pieces, profile_table
     from experiments.roofline import update_pieces
 
     config = small_config(method="Ours+QAvg", td3=TD3Config(hidden=16, batch_size=8, warmup_steps=3))
@@ -469,7 +469,7 @@ def test_a_round_too_large_for_the_device_stops_before_anything_is_written(tmp_p
     before = _tree_bytes(tmp_path / "r")
     state_bytes = runner.plan_group([cell], tmp_path / "probe").state_bytes
     monkeypatch.setattr(runner, "memory_budget", lambda devices: None)
-    monkeypatch.setattr(memory, "device_memory_limit", lambda: state_bytes + 1)  # the state alone would fit
+    monkeypatch.setattr(device_memory, "device_memory_limit", lambda: state_bytes + 1)  # the state alone would fit
     made = []
     planned = runner.plan_group
     monkeypatch.setattr(runner, "plan_group",
@@ -513,7 +513,7 @@ def test_running_out_of_device_memory_mid_run_is_a_clear_error_that_keeps_the_ro
 def test_only_running_out_of_device_memory_becomes_the_clear_error():
     import jax
 
-    from experiments.memory import on_out_of_memory
+    from experiments.device_memory import on_out_of_memory
 
     with pytest.raises(RunError, match="^too big$") as err:
         with on_out_of_memory(lambda: RunError("too big")):

@@ -18,7 +18,7 @@ import pytest
 from experiments import bench, bench_envs, cli, rendezvous, runner
 
 BAD = ["abc", "-1", "0", "1e3", "", "nan", "inf", "-inf", str(2**70), "none", "1,2", "0.5", "1"]
-BASE = {"run": [], "table": ["2"], "grid": ["grid.toml"], "report": ["good"], "bench": [], "bench-envs": []}
+BASE = {"run": [], "table": ["2"], "grid": ["grid.toml"], "report": ["good", "--no-plots"], "bench": [], "bench-envs": []}
 NAMES = ["", ".", "..", "../up", "a/b", "ä", "ö", "Run", "%2E", "x" * 300, "ä" * 130, "-", " ", "\t", "a\x00b"]
 PATHS = ["", ".", "..", "/", "/dev/null", "no/such/folder", "file.txt", "file.txt/below", "runs/done", "mine",
          "ä", "x" * 300, "/proc/1/nope"]

@@ -29,10 +29,10 @@ def test_ring_buffer_wraps_and_samples_valid_entries():
 
 
 def test_half_precision_buffer_halves_bytes_and_samples_float32():
-    from fdrl_jax.replay import replay_bytes
+    from fdrl_jax.communication import tree_bytes
 
     full, half = replay_init(8, 3, 1), replay_init(8, 3, 1, jnp.bfloat16)
-    assert replay_bytes(full) == 8 * (3 + 1 + 1 + 3 + 1) * 4 and replay_bytes(half) == replay_bytes(full) // 2
+    assert tree_bytes(full.data) == 8 * (3 + 1 + 1 + 3 + 1) * 4 and tree_bytes(half.data) == tree_bytes(full.data) // 2
     half = replay_add(half, Batch(jnp.array([1.0, 0.1, 3.0]), jnp.array([-0.5]), jnp.asarray(2.0),
                                   jnp.array([1.0, 0.2, 3.0]), jnp.asarray(0.0)))
     s = replay_sample(half, jax.random.key(0), 4)

@@ -47,6 +47,17 @@ def adapt(coef, measured, target, low, high=20.0):
     return jnp.clip(coef, low, high)
 
 
+def _upload(client, server=None):
+    return {"actor": client.agent.actor.variables, "critic": client.agent.critic.variables}
+
+
+def _download(client, global_payload, server):
+    """Adopt the global model; it is both the global and the old snapshot until the next refresh."""
+    client = adopt_global(client, global_payload, reset_targets=True)
+    g = global_payload["actor"]["params"]
+    return client.replace(fed=client.fed.replace(global_params=g, old_params=g, updates=jnp.zeros((), jnp.int32)))
+
+
 def make_fedkl(average: str = "mean", policy_std: float = 0.1, kl_target: float = 2e-4,
                global_target: float = 7e-2, beta: float = 1.0, sigma: float = 1.0,
                snapshot_interval: int = 10) -> Strategy:
@@ -74,20 +85,12 @@ def make_fedkl(average: str = "mean", policy_std: float = 0.1, kl_target: float 
             updates=jnp.where(refresh, 0, updates),
         )
 
-    def upload(client, server=None):
-        return {"actor": client.agent.actor.variables, "critic": client.agent.critic.variables}
-
-    def download(client, global_payload, server):
-        client = adopt_global(client, global_payload, reset_targets=True)
-        g = global_payload["actor"]["params"]
-        return client.replace(fed=client.fed.replace(global_params=g, old_params=g, updates=jnp.zeros((), jnp.int32)))
-
     return Strategy(
         name="fedkl",
-        init_server=first_upload(upload),
-        upload=upload,
+        init_server=first_upload(_upload),
+        upload=_upload,
         aggregate=average_each_network(average),
-        download=download,
+        download=_download,
         eval_actor=broadcast_global_actor,
         commit=record_global,
         weights=sample_weights,

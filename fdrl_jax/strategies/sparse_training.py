@@ -1,6 +1,6 @@
 """The ST switch on the server side: wraps any strategy so that every sparse network of the aggregate
 is pruned back to the clients' layer budgets by top-k magnitude, and clients that adopt a new mask
-have their Adam moments reset where the mask changed (design.md §2.3)."""
+have their Adam moments reset where the mask changed (docs/design.md §2.3)."""
 from __future__ import annotations
 
 import jax

@@ -4,8 +4,8 @@ import sys
 
 import pytest
 
-from experiments.record import CellRecord
-from experiments.store import RunFolder
+from experiments.metrics_writer import CellRecord
+from experiments.run_folder import RunFolder
 from tests.helpers import small_config
 
 BYTES = dict(upload_bytes_dense=40, upload_bytes_sparse=24, download_bytes_dense=40, download_bytes_sparse=20)

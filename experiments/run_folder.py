@@ -1,4 +1,4 @@
-"""The results store: one folder per run (a cell: one configuration, all its seeds).
+"""Run folders: one folder per run (a cell: one configuration, all its seeds), and what it holds.
 
     <out>/<cell>/config.json     resolved config, strategy choices, library/JAX versions, device, sparsity
     <out>/<cell>/metrics.jsonl   one line per round and seed

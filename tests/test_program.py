@@ -1,0 +1,35 @@
+"""The library's entry point, `fdrl_jax.make_program`: the README's snippet runs as written, and its
+program is the one `fdrl run` runs (the same metrics, bit for bit on the CPU)."""
+import contextlib
+import io
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+
+from experiments.cli import main
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+def _snippet() -> str:
+    section = README.read_text().split("## Using the library", 1)[1]
+    return re.search(r"```python\n(.*?)```", section, re.S).group(1)
+
+
+def test_the_readme_snippet_runs_and_matches_fdrl_run(tmp_path, capsys):
+    scope: dict = {}
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        exec(_snippet(), scope)  # as written in the README
+    program, metrics = scope["program"], scope["metrics"]
+    assert [line.split()[0] for line in printed.getvalue().splitlines()] == ["0", "2"]
+    assert metrics["eval_return"].shape == (2, 2, 3) and np.isfinite(metrics["eval_return"]).all()
+    # the same configuration through the command line: the same rounds, to the last bit
+    c = program.config
+    assert main(["run", "--task", c.task, "--method", "Ours+QAvg", "--clients", "3", "--seeds", "2", "--rounds", "4",
+                 "--chunk-rounds", "2", "--out", str(tmp_path), "--name", "cli", "--no-progress"]) == 0
+    rows = [json.loads(line) for line in (tmp_path / "cli" / "metrics.jsonl").read_text().splitlines()]
+    last = {r["seed"]: r["eval_return_clients"] for r in rows if r["round"] == 3}
+    np.testing.assert_array_equal(np.asarray([last[0], last[1]], np.float32), np.asarray(metrics["eval_return"][:, 1]))
