@@ -62,7 +62,7 @@ GRIDS = {
 }
 
 
-def _workspace(root: Path) -> dict[str, Path]:
+def _workspace(root: Path) -> Path:
     """Runs of every state that a mistaken command could harm, and the files that odd paths name."""
     config = cli.run_config([]).to_dict()
     _finished_run(root / "runs" / "done", config, "done")
@@ -85,7 +85,7 @@ def _workspace(root: Path) -> dict[str, Path]:
     (root / "latin1.toml").write_bytes(b"name = '\xe4'\n")
     for name, text in GRIDS.items():
         (root / name).write_text(text)
-    return {"root": root}
+    return root
 
 
 def _value_flags() -> list[tuple[str, str, bool]]:
@@ -159,7 +159,7 @@ def _invoke(argv: list[str]) -> int | str:
 
 
 def test_no_invocation_ends_in_a_traceback_or_changes_a_file(tmp_path, monkeypatch, capsys):
-    ws = _workspace(tmp_path)["root"]
+    ws = _workspace(tmp_path)
     monkeypatch.chdir(ws)
     for target, name in ((runner, "make_env"), (runner, "run_cells"), (runner, "compile_groups"),
                          (bench, "main_bench"), (bench_envs, "main_bench"), (rendezvous, "meet")):
@@ -192,7 +192,7 @@ def test_no_invocation_ends_in_a_traceback_or_changes_a_file(tmp_path, monkeypat
 
 
 def test_the_fuzzed_resumes_each_refuse_with_their_own_reason(tmp_path, monkeypatch, capsys):
-    ws = _workspace(tmp_path)["root"]
+    ws = _workspace(tmp_path)
     monkeypatch.chdir(ws)
     monkeypatch.setattr(runner, "make_env", _accept)
     before = _hashes(ws)
@@ -236,7 +236,7 @@ ISSUE_CASES = {  # the cases that the hardening was asked for, each refused in i
 
 
 def test_each_case_of_the_hardening_is_refused_in_its_own_line(tmp_path, monkeypatch, capsys):
-    ws = _workspace(tmp_path)["root"]
+    ws = _workspace(tmp_path)
     monkeypatch.chdir(ws)
     monkeypatch.setattr(runner, "make_env", _accept)
     before = _hashes(ws)

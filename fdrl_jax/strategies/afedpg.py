@@ -56,11 +56,39 @@ def server_steps(theta, theta_prev, d, k, eta, deltas, order, k0):
     return theta, theta_prev, d, k
 
 
+def _init_client(agent):
+    return AFedPGClient(jnp.ones(()), agent.actor.params)
+
+
+def _commit(server, global_payload, payloads):
+    masks = global_payload["actor"]["masks"]  # after ST's pruning: keep the server's vectors on them
+    return {**server, "global": global_payload, "theta_prev": apply_masks(server["theta_prev"], masks),
+            "d": apply_masks(server["d"], masks)}, global_payload
+
+
+def _download(client, global_payload, server):
+    """Start from the lookahead theta + ((1 - alpha)/alpha)(theta - theta_prev); critics and targets adopted."""
+    theta, masks = global_payload["actor"]["params"], global_payload["actor"]["masks"]
+    alpha = alpha_at(server["k"])
+    look = apply_masks(jax.tree.map(lambda t, p: t + (1 - alpha) / alpha * (t - p), theta, server["theta_prev"]),
+                       masks)
+    agent = client.agent
+    actor = agent.actor.replace(variables={"params": look, "masks": masks})
+    critic = agent.critic.replace(variables=global_payload["critic"])
+    agent = agent.replace(actor=actor, critic=critic, actor_target=look,
+                          critic_target=global_payload["critic"]["params"])
+    return client.replace(agent=agent, fed=client.fed.replace(start=look))
+
+
+def _with_speeds(clients):
+    """Each client's mean compute time per round, drawn once: U(0.5, 1.5)."""
+    k = uniform_weights(clients).shape[0]
+    speeds = jax.random.uniform(jax.random.fold_in(clients.key[0], 0xA5), (k,), minval=0.5, maxval=1.5)
+    return clients.replace(fed=clients.fed.replace(speed=speeds))
+
+
 def make_afedpg(average: str = "mean", eta: float = 0.0, eta_decay: float = 1.0, jitter: float = 0.3) -> Strategy:
     """`eta` 0 = calibrate to the median first-round update norm."""
-
-    def init_client(agent):
-        return AFedPGClient(jnp.ones(()), agent.actor.params)
 
     def upload(client, server=None):
         agent = client.agent
@@ -93,38 +121,17 @@ def make_afedpg(average: str = "mean", eta: float = 0.0, eta_decay: float = 1.0,
         server = {**server, "theta_prev": theta_prev, "d": d, "k": k, "eta": eta_now, "rounds": server["rounds"] + 1}
         return server, {"actor": actor, "critic": average_network(payloads["critic"], weights, average)}
 
-    def commit(server, global_payload, payloads):
-        masks = global_payload["actor"]["masks"]  # after ST's pruning: keep the server's vectors on them
-        return {**server, "global": global_payload, "theta_prev": apply_masks(server["theta_prev"], masks),
-                "d": apply_masks(server["d"], masks)}, global_payload
-
-    def download(client, global_payload, server):
-        theta, masks = global_payload["actor"]["params"], global_payload["actor"]["masks"]
-        alpha = alpha_at(server["k"])
-        look = apply_masks(jax.tree.map(lambda t, p: t + (1 - alpha) / alpha * (t - p), theta, server["theta_prev"]),
-                           masks)
-        agent = client.agent
-        actor = agent.actor.replace(variables={"params": look, "masks": masks})
-        critic = agent.critic.replace(variables=global_payload["critic"])
-        agent = agent.replace(actor=actor, critic=critic, actor_target=look,
-                              critic_target=global_payload["critic"]["params"])
-        return client.replace(agent=agent, fed=client.fed.replace(start=look))
-
-    def init_speeds(clients):
-        k = uniform_weights(clients).shape[0]
-        return jax.random.uniform(jax.random.fold_in(clients.key[0], 0xA5), (k,), minval=0.5, maxval=1.5)
-
     return Strategy(
         name="afedpg",
         init_server=init_server,
         upload=upload,
         aggregate=aggregate,
-        download=download,
+        download=_download,
         eval_actor=broadcast_global_actor,
-        commit=commit,
+        commit=_commit,
         weights=uniform_weights,
-        init_client=init_client,
-        init_clients=lambda clients: clients.replace(fed=clients.fed.replace(speed=init_speeds(clients))),
+        init_client=_init_client,
+        init_clients=_with_speeds,
         doc={
             "asynchrony": "simulated: per-client speed U(0.5, 1.5) x log-normal jitter per round; arrivals in time order [ours]",
             "alpha": "(k0 + 1)^(-4/5) with k0 the version the client started from (delayed index)",

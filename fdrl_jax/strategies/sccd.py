@@ -25,6 +25,9 @@ global (averaged) actor on every client's environment.
 """
 from __future__ import annotations
 
+import functools
+from typing import Callable
+
 import jax
 import jax.numpy as jnp
 import optax
@@ -61,12 +64,63 @@ def make_sccd(config, env: DynamicEnv, average: str = "mean", td_weight: float =
               distill_weight_decay: float = 1e-2, target_tau: float = 0.01,
               late_actor_fraction: float = 0.25) -> Strategy:
     td3 = make_td3(config, env.obs_dim, env.act_dim, env.max_action)
-    hidden, xi, batch_size = config.td3.hidden, td3.q1.xi, config.td3.batch_size
-    features_net, head_net = Features((hidden, hidden), xi), SparseMLP((hidden,), 1, xi)
-    distill_opt = optax.adamw(distill_lr, weight_decay=distill_weight_decay)
-    n_local = local_steps(config)
-    late_after = int(round((1.0 - late_actor_fraction) * config.rounds))  # rounds done before the extra steps
+    hidden, xi = config.td3.hidden, td3.q1.xi
+    head_net = SparseMLP((hidden,), 1, xi)
+    features_of, heads_apply = _split_critic(Features((hidden, hidden), xi), head_net)
+    distil = _make_distil(head_net, optax.adamw(distill_lr, weight_decay=distill_weight_decay), pseudo_samples,
+                          distill_epochs)
 
+    def upload(client, server=None):
+        agent = client.agent
+        k_batch, k_draw = jax.random.split(jax.random.fold_in(client.key, 0x5CCD))
+        batch = replay_sample(client.buffer, k_batch, config.td3.batch_size)
+        heads = head_variables(agent.critic.variables)
+        feats = features_of(agent.critic.variables, batch.obs, batch.action)
+        pseudo = jax.vmap(lambda k, f: pseudo_features(k, f, pseudo_samples))(jax.random.split(k_draw, 2), feats)
+        return {"actor": agent.actor.variables, "head": heads, "pseudo_features": pseudo,
+                "pseudo_labels": heads_apply(heads, pseudo)}
+
+    def aggregate(server, payloads, weights):
+        return server, {"actor": average_network(payloads["actor"], weights, average),
+                        "head": average_network(payloads["head"], weights, average)}
+
+    def commit(server, global_payload, payloads):
+        key, k_distil = jax.random.split(server["key"])
+        head_dist, _ = distil(global_payload["head"], payloads["pseudo_features"], payloads["pseudo_labels"],
+                              k_distil)
+        global_payload = {**global_payload, "head_dist": head_dist}
+        return {"global": global_payload, "key": key, "round": server["round"] + 1}, global_payload
+
+    late_after = int(round((1.0 - late_actor_fraction) * config.rounds))  # rounds done before the extra steps
+    return Strategy(
+        name="sccd",
+        init_server=_init_server,
+        upload=upload,
+        aggregate=aggregate,
+        commit=commit,
+        download=functools.partial(_download, target_tau=target_tau),
+        after_download=_make_after_download(config, td3, features_of, heads_apply, td_weight, critic_steps,
+                                            late_after),
+        eval_actor=broadcast_global_actor,
+        weights=uniform_weights,
+        doc={
+            "critics": "split: local feature block (s,a)->H->H, shared head H->H->1 [code]",
+            "shared": "actor, both heads, pseudo-features and their labels [code]",
+            "pseudo_features": f"{pseudo_samples} per head from the Gaussian of one fresh replay batch's features [ours]",
+            "server_distill": f"{distill_epochs} epochs AdamW lr {distill_lr} wd {distill_weight_decay} [code]",
+            "client_distill": f"{critic_steps} steps of {td_weight} TD + {1 - td_weight:g} MSE to h_dist, after warm-up [code/ours]",
+            "targets": f"soft update tau {target_tau} toward the averaged actor and h_dist [code]",
+            "late_actor": f"one extra -Q1 step per round in the last {late_actor_fraction:g} of rounds [code]",
+            "actor_period": "averaged every round [ours]",
+            "st": "heads and actor pruned after averaging; h_dist distilled within the pruned masks [ours]",
+            "aux_model": "local, never uploaded [ours]",
+            "average": average,
+        },
+    )
+
+
+def _split_critic(features_net: Features, head_net: SparseMLP) -> tuple[Callable, Callable]:
+    """(features_of, heads_apply) of the two split critics."""
     def features_of(critic_variables, obs, action):
         """(2, B, H): each critic's features of (s, a)."""
         x = jnp.concatenate([obs, action], -1)
@@ -77,26 +131,18 @@ def make_sccd(config, env: DynamicEnv, average: str = "mean", td_weight: float =
         """Heads (leading 2) on features (2, B, H) -> (2, B)."""
         return jax.vmap(lambda v, f: head_net.apply(v, f)[0][..., 0])(heads, features)
 
-    def upload(client, server=None):
-        agent = client.agent
-        k_batch, k_draw = jax.random.split(jax.random.fold_in(client.key, 0x5CCD))
-        batch = replay_sample(client.buffer, k_batch, batch_size)
-        heads = head_variables(agent.critic.variables)
-        feats = features_of(agent.critic.variables, batch.obs, batch.action)
-        pseudo = jax.vmap(lambda k, f: pseudo_features(k, f, pseudo_samples))(jax.random.split(k_draw, 2), feats)
-        return {"actor": agent.actor.variables, "head": heads, "pseudo_features": pseudo,
-                "pseudo_labels": heads_apply(heads, pseudo)}
+    return features_of, heads_apply
 
-    def init_server(clients):
-        first = jax.tree.map(lambda x: x[0], clients.agent)
-        head = head_variables(first.critic.variables)
-        return {"global": {"actor": first.actor.variables, "head": head, "head_dist": head},
-                "key": jax.random.fold_in(clients.key[0], 0x5CCD), "round": jnp.zeros((), jnp.int32)}
 
-    def aggregate(server, payloads, weights):
-        return server, {"actor": average_network(payloads["actor"], weights, average),
-                        "head": average_network(payloads["head"], weights, average)}
+def _init_server(clients):
+    first = jax.tree.map(lambda x: x[0], clients.agent)
+    head = head_variables(first.critic.variables)
+    return {"global": {"actor": first.actor.variables, "head": head, "head_dist": head},
+            "key": jax.random.fold_in(clients.key[0], 0x5CCD), "round": jnp.zeros((), jnp.int32)}
 
+
+def _make_distil(head_net: SparseMLP, distill_opt, pseudo_samples: int, distill_epochs: int) -> Callable:
+    """The server's distillation of both averaged heads on the clients' pooled pseudo-data."""
     def distil_head(head: dict, x: jax.Array, y: jax.Array, key: jax.Array) -> tuple[dict, jax.Array]:
         """One head (no critic axis) fitted to (x (N, H), y (N,)); returns (variables, loss per epoch)."""
         steps = x.shape[0] // pseudo_samples
@@ -125,26 +171,29 @@ def make_sccd(config, env: DynamicEnv, average: str = "mean", td_weight: float =
         y = jnp.swapaxes(labels, 0, 1).reshape(2, -1)
         return jax.vmap(distil_head)(head, x, y, jax.random.split(key, 2))
 
-    def commit(server, global_payload, payloads):
-        key, k_distil = jax.random.split(server["key"])
-        head_dist, _ = distil(global_payload["head"], payloads["pseudo_features"], payloads["pseudo_labels"],
-                              k_distil)
-        global_payload = {**global_payload, "head_dist": head_dist}
-        return {"global": global_payload, "key": key, "round": server["round"] + 1}, global_payload
+    return distil
 
-    def download(client, global_payload, server):
-        agent = client.agent
-        actor = global_payload["actor"]
-        critic = with_head(agent.critic.variables, global_payload["head"])
-        head_dist, head_masks = global_payload["head_dist"]["params"], global_payload["head"]["masks"]
-        target_head = soft_update(head_dist, agent.critic_target["head"], head_masks, target_tau)
-        agent = agent.replace(
-            actor=agent.actor.replace(variables=actor),
-            critic=agent.critic.replace(variables=critic),
-            actor_target=soft_update(actor["params"], agent.actor_target, actor["masks"], target_tau),
-            critic_target=apply_masks({**agent.critic_target, "head": target_head}, critic["masks"]),
-        )
-        return client.replace(agent=agent)
+
+def _download(client, global_payload, server, target_tau: float):
+    """Adopt the averaged actor and heads; targets move toward the averaged actor and h_dist."""
+    agent = client.agent
+    actor = global_payload["actor"]
+    critic = with_head(agent.critic.variables, global_payload["head"])
+    head_dist, head_masks = global_payload["head_dist"]["params"], global_payload["head"]["masks"]
+    target_head = soft_update(head_dist, agent.critic_target["head"], head_masks, target_tau)
+    agent = agent.replace(
+        actor=agent.actor.replace(variables=actor),
+        critic=agent.critic.replace(variables=critic),
+        actor_target=soft_update(actor["params"], agent.actor_target, actor["masks"], target_tau),
+        critic_target=apply_masks({**agent.critic_target, "head": target_head}, critic["masks"]),
+    )
+    return client.replace(agent=agent)
+
+
+def _make_after_download(config, td3, features_of: Callable, heads_apply: Callable, td_weight: float,
+                         critic_steps: int, late_after: int) -> Callable:
+    """The client's critic steps on p TD + (1 - p) MSE to h_dist after warm-up, and the late extra actor step."""
+    batch_size, n_local = config.td3.batch_size, local_steps(config)
 
     def distillation_loss(params, masks, batch, y, head_dist):
         critic = {"params": params, "masks": masks}
@@ -177,27 +226,4 @@ def make_sccd(config, env: DynamicEnv, average: str = "mean", td_weight: float =
         agent = jax.lax.cond(past_warmup & (server["round"] > late_after), late_actor, lambda a: a, agent)
         return client.replace(agent=agent, key=key)
 
-    return Strategy(
-        name="sccd",
-        init_server=init_server,
-        upload=upload,
-        aggregate=aggregate,
-        commit=commit,
-        download=download,
-        after_download=after_download,
-        eval_actor=broadcast_global_actor,
-        weights=uniform_weights,
-        doc={
-            "critics": "split: local feature block (s,a)->H->H, shared head H->H->1 [code]",
-            "shared": "actor, both heads, pseudo-features and their labels [code]",
-            "pseudo_features": f"{pseudo_samples} per head from the Gaussian of one fresh replay batch's features [ours]",
-            "server_distill": f"{distill_epochs} epochs AdamW lr {distill_lr} wd {distill_weight_decay} [code]",
-            "client_distill": f"{critic_steps} steps of {td_weight} TD + {1 - td_weight:g} MSE to h_dist, after warm-up [code/ours]",
-            "targets": f"soft update tau {target_tau} toward the averaged actor and h_dist [code]",
-            "late_actor": f"one extra -Q1 step per round in the last {late_actor_fraction:g} of rounds [code]",
-            "actor_period": "averaged every round [ours]",
-            "st": "heads and actor pruned after averaging; h_dist distilled within the pruned masks [ours]",
-            "aux_model": "local, never uploaded [ours]",
-            "average": average,
-        },
-    )
+    return after_download
