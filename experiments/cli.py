@@ -269,10 +269,10 @@ def _json_file(text: str) -> str:
     """A new file, in a folder that exists: the rows are written after each measurement, and a file that
     this command did not create is never replaced."""
     path = _path(text, "file")
-    if _exists(path, text) and path.is_dir():
-        raise argparse.ArgumentTypeError(f"{text!r} is a folder; expected a file name such as rows.json")
-    if path.exists() or path.is_symlink():
-        raise argparse.ArgumentTypeError(f"{text!r} exists; name a new file (nothing is replaced)")
+    if _exists(path, text) or path.is_symlink():
+        what = "is a folder; expected a file name such as rows.json" if path.is_dir() else \
+            "exists; name a new file (nothing is replaced)"
+        raise argparse.ArgumentTypeError(f"{text!r} {what}")
     parent = path.parent
     if not parent.is_dir():
         raise argparse.ArgumentTypeError(f"{text!r}: folder {parent} does not exist")
@@ -349,6 +349,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _is_out_of_memory(err: Exception) -> bool:
+    """Wider than device_memory.out_of_memory (a JaxRuntimeError during a run): JAX's start-up and the host
+    raise other types."""
     text = str(err)
     return isinstance(err, MemoryError) or "RESOURCE_EXHAUSTED" in text or "out of memory" in text.lower()
 

@@ -163,6 +163,10 @@ def _curves(runs: list[dict], table_key: str, out: Path) -> list[Path]:
     return paths
 
 
+def _table_key(table: int | None) -> str:
+    return f"t{table}" if table else "runs"
+
+
 def _curve_path(out: Path, table_key: str, column: str) -> Path:
     return out / safe_name(f"curves-{table_key}-{column}.png")  # a task name is one component, whatever it holds
 
@@ -262,8 +266,7 @@ def write_report(folders, out: str | Path | None = None, with_iqm: bool = False,
                           "(a run is finished once its summary.json exists)")
     out = Path(out) if out else folders[0]
     md, path_csv, path_cmp = out / "report.md", out / "report.csv", out / "comparisons.csv"
-    curves = [_curve_path(out, f"t{r['cell']['table']}" if r["cell"]["table"] else "runs", r["cell"]["column"])
-              for r in runs] if plots else []
+    curves = [_curve_path(out, _table_key(r["cell"]["table"]), r["cell"]["column"]) for r in runs] if plots else []
     out.mkdir(parents=True, exist_ok=True)
     _claim(out, [md, path_csv, path_cmp, *dict.fromkeys(curves)])
     if with_iqm:
@@ -275,7 +278,7 @@ def write_report(folders, out: str | Path | None = None, with_iqm: bool = False,
         members = [r for r in runs if r["cell"]["table"] == table]
         lines += _table_lines(table, members, with_iqm)
         if plots:
-            written += _curves(members, f"t{table}" if table else "runs", out)
+            written += _curves(members, _table_key(table), out)
     rows, notes = comparisons(runs)
     lines += markdown(rows, notes)
     if unfinished:

@@ -11,7 +11,6 @@ finished cell is skipped unless forced.
 from __future__ import annotations
 
 import json
-import re
 from pathlib import Path
 from typing import Any
 
@@ -88,19 +87,21 @@ class RunFolder:
     def checkpoint_path(self) -> Path:
         return self.path / "checkpoint"
 
-    def recorded_config(self) -> dict | None:
+    def _recorded(self, key: str, kind: type) -> Any:
+        """Field `key` of the folder's config.json when it is a `kind`; None when missing or unreadable."""
         try:
-            return json.loads((self.path / "config.json").read_text())["config"]
-        except (OSError, ValueError, KeyError):
+            meta = json.loads((self.path / "config.json").read_text())
+        except (OSError, ValueError):
             return None
+        value = meta.get(key) if isinstance(meta, dict) else None
+        return value if isinstance(value, kind) else None
+
+    def recorded_config(self) -> dict | None:
+        return self._recorded("config", dict)
 
     def recorded_name(self) -> str | None:
         """The run name that made this folder (older folders do not record it)."""
-        try:
-            name = json.loads((self.path / "config.json").read_text()).get("name")
-        except (OSError, ValueError, AttributeError):
-            return None
-        return name if isinstance(name, str) else None
+        return self._recorded("name", str)
 
     def finished(self, config: dict) -> bool:
         return self.summary_path.exists() and self.recorded_config() == config
@@ -123,9 +124,7 @@ class RunFolder:
     def truncate_rows(self, before_round: int) -> list[dict]:
         """Keep the rows of the rounds before `before_round` (a resume point); returns them."""
         rows = self.rows(before_round)
-        tmp = self.path / ".metrics.jsonl.tmp"
-        tmp.write_text("".join(json.dumps(r) + "\n" for r in rows))
-        tmp.replace(self.metrics_path)
+        write_text(self.metrics_path, "".join(json.dumps(r) + "\n" for r in rows))
         return rows
 
 
