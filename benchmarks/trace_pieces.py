@@ -25,8 +25,7 @@ from experiments.bench_pieces import piece_loop
 from experiments.roofline import update_pieces
 from experiments.timing import median_spread, timed_calls
 from fdrl_jax.config import Config, validate
-from fdrl_jax.round import make_federation
-from fdrl_jax.strategies import make_strategy
+from fdrl_jax.program import make_program
 
 PRECISIONS = ("default", "tensorfloat32", "float32", "bfloat16")
 
@@ -117,11 +116,10 @@ def main() -> None:
         show(name, wall, lines)
 
     # the full local step, as `fdrl bench` times it: past the warm-up, K clients of one run
-    full = validate(config.replace(clients=k, seeds=1, rounds=1, local_steps=args.iters))
-    fed = make_federation(full, env, make_strategy(full, env))
-    t0 = jnp.int32(full.td3.warmup_steps)
-    local = lambda cs: jax.vmap(jax.vmap(fed.client.local_phase, in_axes=(0, None)), in_axes=(0, None))(cs, t0)[0]
-    state = jax.jit(jax.vmap(fed.init))(jax.random.split(jax.random.key(0), 1)).clients
+    program = make_program(config.replace(clients=k, seeds=1, rounds=1, local_steps=args.iters), env)
+    t0 = jnp.int32(program.config.td3.warmup_steps)
+    local = lambda cs: program.local(cs, t0)[0]
+    state = program.init(*program.init_args).clients
     wall, lines = kernel_table(jax.jit(local, donate_argnums=0).lower(state).compile(), state, args.iters)
     traces["full_step"] = {"wall_ms_per_iter": wall * 1e3, "lines": lines}
     show("full step", wall, lines)

@@ -38,19 +38,9 @@ SPECS = {
     "ant": ("ant", 27, 8),
     "humanoid": ("humanoid", 244, 17),
 }
-# "auto": the faster engine for a batch of B environments stepped together (runs x clients). On a CPU, MuJoCo
-# C at every B (this project's 2-core CPU, `fdrl bench-envs --backend mujoco,mjx`: hopper 5.4x MJX's steps/s
-# at B = 5 and 18.5x at 256; ant 0.92x at 5, 1.5x at 256). On a GPU, MuJoCo C up to HOST_UP_TO[task] and
-# MJX beyond, from ms per env step of the whole batch measured on 2026-12-19 (MuJoCo C's threaded rollout on
-# 16 host cores, H200 machine; MJX `fdrl bench-envs` on an H100; BENCHMARKS.md):
-#   task          C: B=5   75     500    2048  | MJX: B=5   128    2048
-#   halfcheetah      0.17  0.83   3.41   10.7  |      12.7  21.0   22.6
-#   hopper           0.20  1.02   4.42   16.0  |       7.8  10.7   14.1
-#   walker2d         0.24  1.17   5.84   20.0  |      10.8  15.9   17.1
-#   ant              0.49  1.97   12.6   47.7  |       1.33  1.56   1.98
-#   humanoid         1.02  5.92   11.7   38.6  |       1.83  2.06   3.54
-# The planar tasks cross between B = 500 and 2048 (halfcheetah not at all up to 2048), ant near 40 and
-# humanoid near 10. `benchmarks/gpu_mujoco.sh` re-measures both engines side by side in one run.
+# "auto": the faster engine for a batch of B environments stepped together (runs x clients): MuJoCo C at
+# every B on a CPU; on a GPU, MuJoCo C up to HOST_UP_TO[task] and MJX beyond. The crossovers are read off
+# the ms-per-step measurements of both engines in BENCHMARKS.md ("MuJoCo C against MJX").
 HOST_UP_TO = {"halfcheetah": 2048, "hopper": 1024, "walker2d": 1024, "ant": 32, "humanoid": 8}
 NOMINAL = {"mass": 1.0, "friction": 1.0}
 MUJOCO_TD3 = {"warmup_steps": 10_000}  # TD3's start steps on MuJoCo (Fujimoto et al.): one round here

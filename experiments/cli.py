@@ -17,7 +17,6 @@ from typing import Any, Callable
 
 from fdrl_jax.config import INT_LIMIT, Config, ConfigError, validate
 from experiments.args import OneLineParser, add_dataclass_flags, build_dataclass
-from experiments.run_folder import tensorboard_missing
 
 
 def _run_control(p: argparse.ArgumentParser, out_default: str) -> None:
@@ -380,8 +379,6 @@ def _main(argv: list[str] | None) -> int:
                 _folder(out)  # the default, when no --out was given (an explicit one was checked by argparse)
             except argparse.ArgumentTypeError as err:
                 raise ConfigError("out", str(err)) from None
-            if control["tensorboard"] and (why := tensorboard_missing()):
-                raise ConfigError("tensorboard", why)
     except ConfigError as err:
         sys.stderr.write(f"{prog}: error: {err}\n")
         return 2

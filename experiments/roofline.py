@@ -34,7 +34,7 @@ from fdrl_jax.auxiliary import update_aux
 from fdrl_jax.client import drop_grow_agent
 from fdrl_jax.config import Config
 from fdrl_jax.replay import Batch
-from fdrl_jax.td3 import init_agent, make_td3, update_actor, update_critic, update_targets
+from fdrl_jax.td3 import init_agent, make_td3_for, update_actor, update_critic, update_targets
 
 # device_kind fragment -> (dense TF32 tensor-core FLOP/s, memory bandwidth B/s), vendor datasheets (SXM)
 PEAKS = {
@@ -81,7 +81,7 @@ def _cost(fn, *args) -> dict[str, float]:
 def update_pieces(config: Config, env: DynamicEnv) -> dict[str, tuple]:
     """Each piece of one client-update of `config` as (step, carry, weight): `step(carry) -> carry` is the
     piece for ONE client, and `weight` how often it runs per client-update (its schedule)."""
-    td3 = make_td3(config, env.obs_dim, env.act_dim, env.max_action)
+    td3 = make_td3_for(config, env)
     key = jax.random.key(0)
     agent = init_agent(td3, key, key)
     b = config.td3.batch_size

@@ -35,7 +35,7 @@ from envs import make_env
 from fdrl_jax import sharding, sparse
 from fdrl_jax.communication import tree_bytes
 from fdrl_jax.config import Config, buffer_capacity, local_steps, validate
-from fdrl_jax.program import make_program
+from fdrl_jax.program import Program, make_program
 from experiments.checkpoint import Checkpoints, saved_rounds
 from experiments.device_memory import device_memory_limit, on_out_of_memory, over_device_limit, program_bytes
 from experiments.metrics_writer import CellRecord
@@ -178,7 +178,7 @@ def _check_controls(force: bool, resume: bool, tensorboard: bool) -> None:  # be
     if force and resume:
         raise RunError("force and resume: choose one (force starts the cells over, resume continues them)")
     if tensorboard and (why := tensorboard_missing()):
-        raise RunError(f"--tensorboard {why}")
+        raise RunError(f"tensorboard: {why}")
 
 
 class Plan(NamedTuple):
@@ -186,19 +186,12 @@ class Plan(NamedTuple):
 
     group: list[Cell]
     todo: list[tuple[Cell, RunFolder]]
-    env: Any
-    strategy: Any
-    fed: Any
-    chunk: Any  # the jitted chunk function
-    init_args: tuple  # (keys,) or (keys, psi): the runs' keys and noise levels
-    init: Any  # the jitted init of every run (placed on the mesh when sharded)
-    shardings: Any  # the state's NamedShardings, or None on one device
-    abstract: Any  # the round state of every run to do, as shapes (jax.eval_shape of init)
+    program: Program  # of every run to do, in the order of `todo`'s cells and their seeds
 
     @property
     def state_bytes(self) -> int:
         """Bytes of the round state, summed over the devices."""
-        return tree_bytes(self.abstract)
+        return tree_bytes(self.program.abstract)
 
 
 # The share of a device's memory that a group's round state may take; the rest is left to the chunk's
@@ -230,7 +223,8 @@ def split_to_fit(plan: Plan, budget: int) -> list[list[Cell]]:
     for (cell, _), n in zip(plan.todo, runs):
         need = n * per_run
         if need > budget:
-            raise RunError(_does_not_fit(cell, n, need, budget, tree_bytes(plan.abstract.clients.buffer) / plan.state_bytes))
+            buffers = tree_bytes(plan.program.abstract.clients.buffer) / plan.state_bytes
+            raise RunError(_does_not_fit(cell, n, need, budget, buffers))
         if groups[-1] and used + need > budget:
             groups.append([])
             used = 0.0
@@ -339,8 +333,7 @@ def plan_group(group: list[Cell], out_root: str | Path, *, force: bool = False, 
     noise = None
     if env.noise_leaf:  # each run's psi, in the clients' centres from the first reset on
         noise = np.concatenate([np.full(c.config.seeds, c.config.env.obs_noise, np.float32) for c, _ in todo])
-    p = make_program(config, env, mesh=mesh, keys=keys, obs_noise=noise)
-    return Plan(group, todo, env, p.strategy, p.federation, p.chunk, p.init_args, p.init, p.shardings, p.abstract)
+    return Plan(group, todo, make_program(config, env, mesh=mesh, keys=keys, obs_noise=noise))
 
 
 def plan_to_fit(group: list[Cell], out_root: str | Path, console: Console,
@@ -366,12 +359,12 @@ def plan_to_fit(group: list[Cell], out_root: str | Path, console: Console,
 
 def plan_devices(plan: Plan) -> int:
     """How many devices the group's clients are sharded over."""
-    return 1 if plan.shardings is None else jax.tree.leaves(plan.shardings)[0].mesh.size
+    return 1 if plan.program.shardings is None else jax.tree.leaves(plan.program.shardings)[0].mesh.size
 
 
 def lower_plan(plan: Plan):
     """Trace the group's chunk on abstract state (no memory is allocated for it)."""
-    return plan.chunk.lower(plan.abstract, 0)
+    return plan.program.chunk.lower(plan.program.abstract, 0)
 
 
 def check_fits(plan: Plan, compiled) -> None:
@@ -426,19 +419,20 @@ def _initial_state(plan: Plan, checkpoints: list[Checkpoints], resume: bool, con
         start, state = _restore_newest_readable(plan, checkpoints, seeds, sorted(common, reverse=True), names, console)
         console.print(f"resuming {names} at round {start + 1}")
         return start, state
-    return 0, plan.init(*plan.init_args)
+    return 0, plan.program.init(*plan.program.init_args)
 
 
 def restore_runs(plan: Plan, checkpoints: list[Checkpoints], seeds: list[int], step: int) -> Any:
     """The group's round state from its cells' checkpoints at `step`, each restored straight into its
-    place (shapes and shardings from `plan.abstract`, no initial state built first) and joined leaf by
-    leaf, each part's leaf freed as it is joined: the peak is one state and one leaf (building a state
+    place (shapes and shardings from the program's `abstract`, no initial state built first) and joined leaf
+    by leaf, each part's leaf freed as it is joined: the peak is one state and one leaf (building a state
     first, then restoring and joining beside it, held three)."""
-    shardings = plan.shardings if plan.shardings is not None else jax.tree.map(lambda _: None, plan.abstract)
+    program = plan.program
+    shardings = program.shardings if program.shardings is not None else jax.tree.map(lambda _: None, program.abstract)
 
     def cell_shape(n):
         return jax.tree.map(lambda a, s: jax.ShapeDtypeStruct((n,) + a.shape[1:], a.dtype, sharding=s),
-                            plan.abstract, shardings)
+                            program.abstract, shardings)
 
     parts = [ck.restore(cell_shape(n), step)[1] for ck, n in zip(checkpoints, seeds)]
     if len(parts) == 1:
@@ -452,26 +446,34 @@ def restore_runs(plan: Plan, checkpoints: list[Checkpoints], seeds: list[int], s
         for ls in leaves:
             ls[i] = None
     state = jax.tree.unflatten(treedef, joined)
-    return state if plan.shardings is None else jax.device_put(state, plan.shardings)
+    return state if program.shardings is None else jax.device_put(state, program.shardings)
 
 
 def run_group(group: list[Cell], out_root: str | Path, *, force: bool = False, resume: bool = False,
               checkpoint_every: int = 0, progress: bool = True, tensorboard: bool = False,
               console: Console | None = None, on_chunk: Callable[[int], None] | None = None,
-              plan: Plan | None = None, compiled: Future | None = None, devices: int | None = None) -> list[dict]:
+              devices: int | None = None) -> list[dict]:
     """Run the cells of one group (see `group_cells`) batched; returns their summaries (finished cells'
     existing summaries included). `on_chunk(rounds_done)` is called as each chunk's results arrive; a
-    KeyboardInterrupt raised there is handled as Ctrl-C is (tests use it to interrupt at a given round).
-    `plan`/`compiled`: the group's plan and a future of its `timed_compile`, when made ahead (run_cells)."""
+    KeyboardInterrupt raised there is handled as Ctrl-C is (tests use it to interrupt at a given round)."""
     _check_controls(force, resume, tensorboard)
-    console = console or Console()
+    return _run_group(group, out_root, force=force, resume=resume, checkpoint_every=checkpoint_every,
+                      progress=progress, tensorboard=tensorboard, console=console or Console(), on_chunk=on_chunk,
+                      devices=devices)
+
+
+def _run_group(group: list[Cell], out_root: str | Path, *, force: bool, resume: bool, checkpoint_every: int,
+               progress: bool, tensorboard: bool, console: Console, on_chunk: Callable[[int], None] | None = None,
+               plan: Plan | None = None, compiled: Future | None = None, devices: int | None = None) -> list[dict]:
+    """`run_group` once its controls are checked. `plan`/`compiled`: the group's plan and a future of its
+    `timed_compile`, when made ahead (run_cells)."""
     if plan is None:
         parts = plan_to_fit(group, out_root, console, force=force, resume=resume,
                             checkpoint_every=checkpoint_every, devices=devices)
         if len(parts) > 1:  # too large for the device together: each part on its own
             kw = dict(force=force, resume=resume, checkpoint_every=checkpoint_every, progress=progress,
                       tensorboard=tensorboard, console=console, on_chunk=on_chunk, devices=devices)
-            return [s for part, p in parts for s in run_group(part, out_root, plan=p, **kw)]
+            return [s for part, p in parts for s in _run_group(part, out_root, plan=p, **kw)]
         plan = parts[0][1]
     if plan is None:
         return _summaries(group, out_root, {})
@@ -564,14 +566,14 @@ def _start(plan: Plan, compiled: Any, group: list[Cell], opened: contextlib.Exit
     checkpoints = open_checkpoints() if keep_checkpoints else []
     start, state = _initial_state(plan, checkpoints, resume, console)
     # run 0, client 0: sparsity and buffer size (gathered to every process when the clients are sharded)
-    first = sharding.gather(lambda c: jax.tree.map(lambda x: x[0, 0], c), state.clients, plan.shardings)
+    first = sharding.gather(lambda c: jax.tree.map(lambda x: x[0, 0], c), state.clients, plan.program.shardings)
     primary = jax.process_index() == 0  # multi-host: every process computes, process 0 alone writes files
     records = []
     for c, f in plan.todo:
         if primary:
             f.path.mkdir(parents=True, exist_ok=True)
             f.summary_path.unlink(missing_ok=True)  # a forced or resumed cell is unfinished until its new summary
-            f.write_json("config.json", _meta(c, plan.strategy, first.agent, first.buffer, group, plan.env))
+            f.write_json("config.json", _meta(c, plan.program.strategy, first.agent, first.buffer, group, plan.program.env))
         records.append(opened.enter_context(CellRecord(f, c.config.seeds, start, primary, tensorboard)))
     console = console if primary else Console(quiet=True)
     return _Session(plan, compiled, state, start, records, checkpoints, open_checkpoints, console, start)
@@ -650,7 +652,7 @@ def _record(s: _Session, metrics: dict, chunk_start: int, n: int) -> None:
 def _checkpoint(s: _Session, done: int, interrupted: bool, checkpoint_every: int) -> None:
     """Save every cell's state after round `done` when due: every `checkpoint_every` rounds, at the end,
     and on a stop request (Ctrl-C always saves, where the task's state can be saved)."""
-    if interrupted and not s.checkpoints and not s.plan.env.task.host:
+    if interrupted and not s.checkpoints and not s.plan.program.env.task.host:
         s.checkpoints = s.open_checkpoints()
     if s.checkpoints and (interrupted or done - s.last_saved >= checkpoint_every or done == s.config.rounds):
         for j, ck in enumerate(s.checkpoints):
@@ -680,21 +682,23 @@ def _finish(s: _Session, group: list[Cell], out_root: str | Path, wall: float, c
     return _summaries(group, out_root, fresh)
 
 
-def run_cells(cells: list[Cell], out_root: str | Path, compile_workers: int | None = None,
-              **kw) -> tuple[list[dict], list[RunError]]:
+def run_cells(cells: list[Cell], out_root: str | Path, compile_workers: int | None = None, *, force: bool = False,
+              resume: bool = False, checkpoint_every: int = 0, progress: bool = True, tensorboard: bool = False,
+              console: Console | None = None, devices: int | None = None) -> tuple[list[dict], list[RunError]]:
     """Every group in turn; a group that fails does not stop the others. Returns (summaries, errors).
 
     All groups are traced first and compiled ahead in a thread pool (`compile_workers`, default: the CPU
     count), so that a table of many programs compiles in parallel while the first groups already run."""
-    _check_controls(kw.get("force", False), kw.get("resume", False), kw.get("tensorboard", False))
+    _check_controls(force, resume, tensorboard)
+    console = console or Console()
+    kw = dict(force=force, resume=resume, checkpoint_every=checkpoint_every, progress=progress,
+              tensorboard=tensorboard, console=console, devices=devices)
     summaries, errors = [], []
-    console = kw.setdefault("console", Console())
     planned = []
     for group in group_cells(cells):
         try:
-            planned += plan_to_fit(group, out_root, console, force=kw.get("force", False),
-                                   resume=kw.get("resume", False), devices=kw.get("devices"),
-                                   checkpoint_every=kw.get("checkpoint_every", 0))
+            planned += plan_to_fit(group, out_root, console, force=force, resume=resume, devices=devices,
+                                   checkpoint_every=checkpoint_every)
         except RunError as err:
             console.print(f"[red]error:[/] {err}")
             errors.append(err)
@@ -709,7 +713,7 @@ def run_cells(cells: list[Cell], out_root: str | Path, compile_workers: int | No
                 summaries += _summaries(group, out_root, {})
                 continue
             try:
-                summaries += run_group(group, out_root, plan=plan, compiled=futures[id(plan)], **kw)
+                summaries += _run_group(group, out_root, plan=plan, compiled=futures[id(plan)], **kw)
             except RunError as err:
                 console.print(f"[red]error:[/] {err}")
                 errors.append(err)

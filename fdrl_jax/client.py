@@ -18,7 +18,8 @@ from fdrl_jax.auxiliary import update_aux
 from fdrl_jax.config import Config, buffer_capacity, local_steps
 from fdrl_jax.replay import Batch, ReplayBuffer, replay_add, replay_init, replay_sample
 from fdrl_jax.strategies.base import Strategy
-from fdrl_jax.td3 import TD3, AgentState, SparseNet, init_agent, make_td3, update_actor, update_critic, update_targets
+from fdrl_jax.td3 import (NETWORKS, TD3, AgentState, SparseNet, adopt_masks, init_agent, make_td3_for, update_actor,
+                          update_critic, update_targets)
 
 
 @struct.dataclass
@@ -65,27 +66,18 @@ def _record(metrics: dict, values: dict) -> dict:
 def drop_grow_agent(agent: AgentState, key: jax.Array, fraction: jax.Array) -> AgentState:
     """Drop/grow every sparse network of the agent (one select for all of them); Adam moments reset at
     the changed positions; targets gated by the new masks."""
-    nets = {"actor": agent.actor, "critic": agent.critic, "aux": agent.aux}
-    keys = dict(zip(nets, jax.random.split(key, 3)))
-    present = [name for name, net in nets.items() if net is not None]
-    done = sparse.drop_grow_many([keys[n] for n in present], [nets[n].params for n in present],
-                                 [nets[n].masks for n in present], fraction)
-    for name, (params, masks, changed) in zip(present, done):
-        keep = jax.tree.map(jnp.logical_not, changed)
-        opt_state = sparse.reset_moments(nets[name].opt_state, params, keep)
-        nets[name] = SparseNet({"params": params, "masks": masks}, opt_state)
-    actor, critic, aux = nets["actor"], nets["critic"], nets["aux"]
-    return agent.replace(
-        actor=actor,
-        critic=critic,
-        aux=aux,
-        actor_target=sparse.apply_masks(agent.actor_target, actor.masks),
-        critic_target=sparse.apply_masks(agent.critic_target, critic.masks),
-    )
+    keys = dict(zip(NETWORKS, jax.random.split(key, len(NETWORKS))))
+    present = [name for name in NETWORKS if getattr(agent, name) is not None]
+    done = sparse.drop_grow_many([keys[n] for n in present], [getattr(agent, n).params for n in present],
+                                 [getattr(agent, n).masks for n in present], fraction)
+    nets = {n: SparseNet({"params": params, "masks": masks}, getattr(agent, n).opt_state)
+            for n, (params, masks, _) in zip(present, done)}
+    keep = {n: jax.tree.map(jnp.logical_not, changed) for n, (_, _, changed) in zip(present, done)}
+    return adopt_masks(agent, nets, keep)
 
 
 def make_client_update(config: Config, env: DynamicEnv, strategy: Strategy) -> ClientFns:
-    td3 = make_td3(config, env.obs_dim, env.act_dim, env.max_action)
+    td3 = make_td3_for(config, env)
     n_local = local_steps(config)
     s_cfg = config.sparse
     topology_on = config.st and s_cfg.sparsity > 0 and s_cfg.drop_fraction > 0

@@ -22,7 +22,8 @@ from jax.sharding import Mesh
 from envs.dynamic import DynamicEnv
 from fdrl_jax import sharding
 from fdrl_jax.config import Config, validate
-from fdrl_jax.round import FedState, Federation, flat_local_phase, make_chunk_fn, make_federation
+from fdrl_jax.client import ClientFns
+from fdrl_jax.round import FedState, _flat_local_phase, _make_chunk, _make_federation
 from fdrl_jax.strategies.base import Strategy
 
 
@@ -42,7 +43,12 @@ class Program(NamedTuple):
     # local(clients, t0) -> (clients, metrics): the clients' local phase over runs x clients, as the round
     # runs it (what `fdrl bench` times)
     local: Callable
-    federation: Federation  # the parts the program is made of: per-client functions, one run's round
+    # the pure, unjitted functions the program is made of, for transformations of one's own: ONE run's
+    # run_init(key, obs_noise=None) -> state (leaves (clients, ...)) and run_round(state, round_index) ->
+    # (state, metrics (clients,)); client: one client's init, step, local phase and TD3 update functions
+    run_init: Callable[..., FedState]
+    run_round: Callable[[FedState, Any], tuple[FedState, dict]]
+    client: ClientFns
 
 
 def make_program(config: Config, env: DynamicEnv | None = None, strategy: Strategy | None = None,
@@ -61,18 +67,18 @@ def make_program(config: Config, env: DynamicEnv | None = None, strategy: Strate
         from fdrl_jax.strategies import make_strategy
 
         strategy = make_strategy(config, env)
-    fed = make_federation(config, env, strategy)
+    fed = _make_federation(config, env, strategy)
     if keys is None:
         keys = jax.random.split(jax.random.key(config.seed), config.seeds)
     init_args = (keys,) if obs_noise is None else (keys, jnp.asarray(obs_noise))
     chunk_rounds = min(config.chunk_rounds, config.rounds)
     # one flat runs x clients axis on one device; nested vmaps where the clients axis is sharded
-    chunk_fn = make_chunk_fn(fed.round, chunk_rounds, config.rounds, None if mesh else fed.runs_round)
-    init_fn = jax.vmap(fed.init) if mesh else fed.runs_init  # the same values; see Federation
+    chunk_fn = _make_chunk(fed.round, chunk_rounds, config.rounds, None if mesh else fed.runs_round)
+    init_fn = jax.vmap(fed.init) if mesh else fed.runs_init  # the same values (tests/test_round.py)
     if mesh is None:
-        local = flat_local_phase(fed.client, 2)
+        local = _flat_local_phase(fed.client, 2)
     else:
         local = jax.vmap(jax.vmap(fed.client.local_phase, in_axes=(0, None)), in_axes=(0, None))
     chunk, init, shardings = sharding.jit_sharded(chunk_fn, init_fn, init_args, mesh)
     return Program(config, env, strategy, init, init_args, chunk, chunk_rounds,
-                   jax.eval_shape(init_fn, *init_args), shardings, local, fed)
+                   jax.eval_shape(init_fn, *init_args), shardings, local, fed.init, fed.round, fed.client)

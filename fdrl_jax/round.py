@@ -1,13 +1,13 @@
-"""The federated round as one compiled step (docs/design.md §1, §3).
+"""The federated round as one compiled step (docs/design.md §1, §3). Public through
+`fdrl_jax.make_program`, which makes the choices among the variants here; only `FedState` is exported.
 
-`make_round_fn(config, env, strategy)` returns a pure `round_fn(state, round_index) -> (state, metrics)`
+`_make_federation(config, env, strategy).round` is a pure `round(state, round_index) -> (state, metrics)`
 that, for all clients at once (vmapped leading axis), runs N_c local env steps with one update each,
 drop/grow on schedule, upload, aggregation (+ top-k pruning under ST), broadcast, evaluation of the
 global model on every client's environment, and communication accounting.
-`Federation.runs_round` is the same round over a leading runs axis (seeds, batched cells), with the
-per-client work vmapped once over runs x clients, whose env steps share one reset conditional;
-`Federation.runs_init` makes its initial state the same way.
-`make_chunk_fn` scans a chunk of rounds of all runs into one call; the caller jits.
+`runs_round` is the same round over a leading runs axis (seeds, batched cells), with the per-client work
+vmapped once over runs x clients, whose env steps share one reset conditional; `runs_init` makes its
+initial state the same way. `_make_chunk` scans a chunk of rounds of all runs into one call.
 """
 from __future__ import annotations
 
@@ -35,7 +35,7 @@ class FedState:
     key: jax.Array  # the run's key; fold_in(round) gives each round's evaluation key
 
 
-class Federation(NamedTuple):
+class _Federation(NamedTuple):
     client: ClientFns
     init: Callable[[jax.Array], FedState]
     # one run; composes with any transformation (vmap over runs, clients sharded over devices)
@@ -46,10 +46,10 @@ class Federation(NamedTuple):
     runs_init: Callable[..., FedState]
 
 
-# Every per-client vmap (`vmap_flat`) is named `CLIENTS`, which the shared reset conditional's `lax.psum`
+# Every per-client vmap (`_vmap_flat`) is named `CLIENTS`, which the shared reset conditional's `lax.psum`
 # needs: JAX keys its trace caches on the named axes in scope, so a name on one vmap and not on another
 # would trace MJX's inner jits (envs/mujoco.py) once more for each.
-def vmap_flat(fn: Callable, in_axes: tuple, lead: int) -> Callable:
+def _vmap_flat(fn: Callable, in_axes: tuple, lead: int) -> Callable:
     """`fn` vmapped over the `lead` leading axes of its batched arguments (in_axes 0), as ONE vmap over
     their flattened product, named `CLIENTS`, outputs reshaped back. Nested vmaps batch `fn`'s jaxpr
     (its while loops: MJX's solver, the local phase's segments) once per level; flattened, the runs x
@@ -71,13 +71,13 @@ def vmap_flat(fn: Callable, in_axes: tuple, lead: int) -> Callable:
     return flat_fn
 
 
-def flat_local_phase(client: ClientFns, lead: int) -> Callable:
+def _flat_local_phase(client: ClientFns, lead: int) -> Callable:
     """`client.local_phase` over `lead` leading axes as one vmap, whose clients skip the MJX tasks'
     resets together on steps where none of them is done (`DynamicEnv.step`'s `reset_axis`)."""
-    return vmap_flat(functools.partial(client.local_phase, reset_axis=CLIENTS), (0, None), lead)
+    return _vmap_flat(functools.partial(client.local_phase, reset_axis=CLIENTS), (0, None), lead)
 
 
-def make_federation(config: Config, env: DynamicEnv, strategy: Strategy) -> Federation:
+def _make_federation(config: Config, env: DynamicEnv, strategy: Strategy) -> _Federation:
     client = make_client_update(config, env, strategy)
     n_local = local_steps(config)
     k = config.clients
@@ -91,7 +91,7 @@ def make_federation(config: Config, env: DynamicEnv, strategy: Strategy) -> Fede
         """One run: shared initial weights (the server's model), per-client masks, physics and streams.
         `obs_noise`: the run's psi when the env keeps it as a leaf (`DynamicEnv.noise_leaf`)."""
         k_weights, k_clients, k_centres, k_run = run_keys(key)
-        clients = vmap_flat(client.init, (None, 0, 0, None), 1)(k_weights, k_clients, k_centres, obs_noise)
+        clients = _vmap_flat(client.init, (None, 0, 0, None), 1)(k_weights, k_clients, k_centres, obs_noise)
         clients = strategy.init_clients(clients)
         return FedState(clients, strategy.init_server(clients), k_run)
 
@@ -102,7 +102,7 @@ def make_federation(config: Config, env: DynamicEnv, strategy: Strategy) -> Fede
         k_weights, k_clients, k_centres, k_run = jax.vmap(run_keys)(keys)
         per_client = lambda x: jnp.broadcast_to(x[:, None], k_clients.shape[:2] + x.shape[1:])
         noise, noise_axis = (None, None) if obs_noise is None else (per_client(jnp.asarray(obs_noise)), 0)
-        clients = vmap_flat(client.init, (0, 0, 0, noise_axis), 2)(per_client(k_weights), k_clients, k_centres, noise)
+        clients = _vmap_flat(client.init, (0, 0, 0, noise_axis), 2)(per_client(k_weights), k_clients, k_centres, noise)
         clients = jax.vmap(strategy.init_clients)(clients)
         return FedState(clients, jax.vmap(strategy.init_server)(clients), k_run)
 
@@ -117,20 +117,20 @@ def make_federation(config: Config, env: DynamicEnv, strategy: Strategy) -> Fede
         the conditional becomes a select (no saving), and with the clients sharded its predicate would be
         an all-reduce on every env step."""
         per_run = (lambda f: f) if lead == 1 else jax.vmap
-        local = flat_local_phase(client, lead) if shared_reset else vmap_flat(client.local_phase, (0, None), lead)
+        local = _flat_local_phase(client, lead) if shared_reset else _vmap_flat(client.local_phase, (0, None), lead)
 
         def round_fn(state: FedState, round_index: jax.Array) -> tuple[FedState, dict]:
             t0 = round_index * n_local
             clients, train = local(state.clients, t0)
             clients, server, actors, comm = per_run(exchange)(clients, state.server)
             eval_keys = per_run(lambda key: jax.random.split(jax.random.fold_in(key, round_index), k))(state.key)
-            returns = vmap_flat(eval_one, (0, 0, 0, 0), lead)(actors, clients.centre, eval_keys, clients.eval_env)
+            returns = _vmap_flat(eval_one, (0, 0, 0, 0), lead)(actors, clients.centre, eval_keys, clients.eval_env)
             metrics = {"eval_return": returns, **train, **comm}  # (K,) each, after any runs axis
             return FedState(clients, server, state.key), metrics
 
         return round_fn
 
-    return Federation(client, init, make_round(1, shared_reset=False), make_round(2, shared_reset=True), runs_init)
+    return _Federation(client, init, make_round(1, shared_reset=False), make_round(2, shared_reset=True), runs_init)
 
 
 def _make_exchange(strategy: Strategy, k: int) -> Callable:
@@ -155,11 +155,7 @@ def _make_exchange(strategy: Strategy, k: int) -> Callable:
     return exchange
 
 
-def make_round_fn(config: Config, env: DynamicEnv, strategy: Strategy):
-    return make_federation(config, env, strategy).round
-
-
-def make_chunk_fn(round_fn, chunk_rounds: int, total_rounds: int, runs_round=None):
+def _make_chunk(round_fn, chunk_rounds: int, total_rounds: int, runs_round=None):
     """`chunk(states, start_round) -> (states, metrics)` for states with a leading runs axis (seeds,
     batched hyperparameters): a scan over `chunk_rounds` rounds of the round vmapped over runs; metrics
     come back as (runs, chunk_rounds, ...). Rounds at or past `total_rounds` are skipped by a real cond
@@ -169,7 +165,7 @@ def make_chunk_fn(round_fn, chunk_rounds: int, total_rounds: int, runs_round=Non
     host (the gymnasium tasks' `io_callback`).
 
     `runs_round`: the round over runs x clients, by default `round_fn` vmapped over runs; pass
-    `Federation.runs_round` (the same values, a shorter trace) when the clients axis is not sharded."""
+    `_Federation.runs_round` (the same values, a shorter trace) when the clients axis is not sharded."""
     runs_round = runs_round or jax.vmap(round_fn, in_axes=(0, None))
 
     def chunk(states, start_round):

@@ -14,7 +14,7 @@ from flax import struct
 from fdrl_jax.config import Config
 from fdrl_jax.networks import Actor, AuxModel, DoubleCritic, DoubleSplitCritic, QNetwork, SplitQNetwork, init_sparse
 from fdrl_jax.replay import Batch
-from fdrl_jax.sparse import apply_masks, er_xi
+from fdrl_jax.sparse import apply_masks, er_xi, reset_moments
 
 Tree = Any
 
@@ -47,6 +47,19 @@ class AgentState:
     actor_target: Tree
     critic_target: Tree
     aux: SparseNet | None  # the auxiliary model when AM is on
+
+
+NETWORKS = ("actor", "critic", "aux")  # the agent's trained networks; its targets follow actor and critic
+
+
+def adopt_masks(agent: AgentState, nets: dict[str, SparseNet], keep: dict[str, Tree]) -> AgentState:
+    """`agent` with `nets` (by name) in place of its networks, each one's Adam moments set to 0 where its
+    `keep` (masks-shaped, boolean) is False, and the targets gated by the new masks. What both drop/grow
+    and adopting downloaded masks (ST) must do to keep the optimizer and the targets in step."""
+    agent = agent.replace(**{n: net.replace(opt_state=reset_moments(net.opt_state, net.params, keep[n]))
+                             for n, net in nets.items()})
+    return agent.replace(actor_target=apply_masks(agent.actor_target, agent.actor.masks),
+                         critic_target=apply_masks(agent.critic_target, agent.critic.masks))
 
 
 class TD3(NamedTuple):
@@ -94,6 +107,12 @@ def make_td3(config: Config, obs_dim: int, act_dim: int, max_action: float) -> T
         aux_step_size=config.aux.step_size,  # resolved by validate
         aux_l1=config.aux.l1,
     )
+
+
+def make_td3_for(config: Config, env) -> TD3:
+    """The learner of `config` for `env`'s observations and actions: the one that the client update and
+    the strategies that need it (FRD's distillation, SCCD's split critics) each build, alike."""
+    return make_td3(config, env.obs_dim, env.act_dim, env.max_action)
 
 
 def init_agent(td3: TD3, weight_key: jax.Array, mask_key: jax.Array) -> AgentState:

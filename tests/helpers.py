@@ -11,7 +11,7 @@ import numpy as np
 
 import envs
 from fdrl_jax.config import Config, SparseConfig, TD3Config, validate
-from fdrl_jax.round import make_federation
+from fdrl_jax.round import _make_federation
 from fdrl_jax.strategies import make_strategy
 
 
@@ -88,7 +88,7 @@ def index(tree, i):
 def compiled_local_phase(config: Config) -> tuple[str, object]:
     """(HLO text of the compiled, vmapped, donated local phase from step 10, the abstract client state)."""
     env = make_env(config)
-    fed = make_federation(config, env, make_strategy(config, env))
+    fed = _make_federation(config, env, make_strategy(config, env))
     state = jax.eval_shape(fed.init, jax.random.key(0)).clients
     local = jax.vmap(fed.client.local_phase, in_axes=(0, None))
     return jax.jit(local, donate_argnums=0).lower(state, jnp.int32(10)).compile().as_text(), state

@@ -11,16 +11,16 @@ import numpy as np
 import envs
 from fdrl_jax import sharding
 from fdrl_jax.config import Config, SparseConfig, TD3Config, validate
-from fdrl_jax.round import make_chunk_fn, make_federation
+from fdrl_jax.round import _make_chunk, _make_federation
 from fdrl_jax.strategies import make_strategy
 
 
 def metrics_of(config, devices):
     env = envs.make_env(config.task, config.env)
-    fed = make_federation(config, env, make_strategy(config, env))
+    fed = _make_federation(config, env, make_strategy(config, env))
     keys = jax.random.split(jax.random.key(0), 2)  # two runs: the runs axis stays whole
     mesh = None if devices is None else sharding.client_mesh(devices)
-    chunk, init, _ = sharding.jit_sharded(make_chunk_fn(fed.round, 2, 2), jax.vmap(fed.init), (keys,), mesh)
+    chunk, init, _ = sharding.jit_sharded(_make_chunk(fed.round, 2, 2), jax.vmap(fed.init), (keys,), mesh)
     state = init(keys)
     hlo = chunk.lower(state, 0).compile().as_text()
     leaves = jax.tree.leaves(state.clients)  # measured before the call: the state is donated to it

@@ -125,7 +125,7 @@ def test_tensorboard_without_tensorboardx_exits_2_before_anything_runs(tmp_path,
 
     cell = Cell("r", small_config(rounds=1, local_steps=2, clients=2))
     for run in (run_group, run_cells):
-        with pytest.raises(RunError, match=r"^--tensorboard needs tensorboardX: pip install"):
+        with pytest.raises(RunError, match=r"^tensorboard: needs tensorboardX: pip install"):
             run([cell], tmp_path / "out", progress=False, tensorboard=True)
     assert not (tmp_path / "out").exists()
 

@@ -15,6 +15,11 @@ from fdrl_jax.config import ConfigError, TD3Config
 from tests.helpers import TINY, TINY_ARGV, small_config
 
 
+def with_init(plan, init):
+    """`plan` with its program's init replaced."""
+    return plan._replace(program=plan.program._replace(init=init))
+
+
 def _rows(folder):
     return [json.loads(line) for line in (folder / "metrics.jsonl").read_text().splitlines()]
 
@@ -94,7 +99,7 @@ def test_resumed_run_equals_the_uninterrupted_one_exactly(tmp_path, monkeypatch,
         raise AssertionError("--resume built an initial state before restoring")
 
     planned = runner.plan_group
-    monkeypatch.setattr(runner, "plan_group", lambda *a, **kw: planned(*a, **kw)._replace(init=no_init))
+    monkeypatch.setattr(runner, "plan_group", lambda *a, **kw: with_init(planned(*a, **kw), no_init))
     resumed = run_group(group, tmp_path / "cut", progress=False, resume=True, checkpoint_every=100)
     for cell, r, f in zip(group, resumed, full):
         assert r["resumed_at_round"] == stop
@@ -185,7 +190,7 @@ def test_checkpoint_managers_are_closed_when_the_run_fails_before_its_first_roun
             raise RunError("out of memory")
 
         planned = runner.plan_group
-        monkeypatch.setattr(runner, "plan_group", lambda *a, **kw: planned(*a, **kw)._replace(init=no_memory))
+        monkeypatch.setattr(runner, "plan_group", lambda *a, **kw: with_init(planned(*a, **kw), no_memory))
     monkeypatch.setattr(runner, "Checkpoints", Counted)
     with pytest.raises(RunError, match="share no round" if fails == "resume" else "out of memory"):
         run_group(group, tmp_path, progress=False, resume=fails == "resume", checkpoint_every=1)
@@ -417,7 +422,7 @@ def test_a_group_too_large_for_the_device_runs_as_programs_that_fit(tmp_path, mo
 
     cells = [Cell(f"c{i}", small_config(**{**TINY, "seed": i})) for i in range(3)]
     plan = runner.plan_group(cells, tmp_path / "probe")
-    assert plan.state_bytes == tree_bytes(plan.init(*plan.init_args))  # what init allocates, counted before
+    assert plan.state_bytes == tree_bytes(plan.program.init(*plan.program.init_args))  # what init allocates, counted before
     per_cell = plan.state_bytes // 3
     monkeypatch.setattr(runner, "memory_budget", lambda devices: 2 * per_cell + per_cell // 2)
     out = tmp_path / "out"
@@ -473,7 +478,7 @@ def test_a_round_too_large_for_the_device_stops_before_anything_is_written(tmp_p
     made = []
     planned = runner.plan_group
     monkeypatch.setattr(runner, "plan_group",
-                        lambda *a, **kw: planned(*a, **kw)._replace(init=lambda *x: made.append(1)))
+                        lambda *a, **kw: with_init(planned(*a, **kw), lambda *x: made.append(1)))
     with pytest.raises(RunError, match=r"^r: the compiled round needs .* GB of device memory \(.* GB of it round "
                                        r"state for 2 run\(s\) x 2 clients\), more than the .* a device allows; "
                                        r"run fewer seeds or clients at once \(--seeds, --clients\)") as err:
@@ -522,3 +527,14 @@ def test_only_running_out_of_device_memory_becomes_the_clear_error():
     with pytest.raises(jax.errors.JaxRuntimeError, match="INTERNAL"):
         with on_out_of_memory(lambda: RunError("too big")):
             raise jax.errors.JaxRuntimeError("INTERNAL: something else")
+
+
+def test_the_grids_that_results_md_runs_load_as_written():
+    from pathlib import Path
+
+    grids = Path(__file__).resolve().parents[1] / "experiments" / "grids"
+    cells = {p.stem: load_grid(str(p)) for p in sorted(grids.glob("*.toml"))}
+    assert {name: len(c) for name, c in cells.items()} == {"ablate": 4, "ablate_cartpole": 4, "alpha": 3, "long": 4}
+    assert all(c.config.seeds == 10 for group in cells.values() for c in group)
+    assert [c.config.aux.step_size for c in cells["alpha"]] == [1e-5, 3e-4, 1e-3]
+    assert {c.config.rounds for c in cells["long"]} == {200}

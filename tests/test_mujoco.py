@@ -18,7 +18,7 @@ from envs import DynamicEnv
 from envs.mujoco import SPECS, brax_env
 from experiments.cli import main
 from fdrl_jax.config import TD3Config
-from fdrl_jax.round import make_federation
+from fdrl_jax.round import _make_federation
 from fdrl_jax.strategies import make_strategy
 from tests.helpers import ROLLOUT_STEPS, rollout_actions, short_episodes, small_config, task_rollout
 
@@ -148,7 +148,7 @@ def test_runs_round_traces_each_mjx_function_once():
     task = dataclasses.replace(hopper, reset=counting("reset", hopper.reset), step=counting("step", hopper.step))
     config = small_config(task="hopper", clients=2, local_steps=3, td3=TD3Config(hidden=8, batch_size=4, warmup_steps=2))
     env = DynamicEnv(task)
-    fed = make_federation(config, env, make_strategy(config, env))
+    fed = _make_federation(config, env, make_strategy(config, env))
     state = jax.eval_shape(fed.runs_init, jax.random.split(jax.random.key(0), 2))  # 2 runs
     assert traced == {"reset": 1, "step": 0}
     jax.eval_shape(fed.runs_round, state, jnp.int32(0))

@@ -6,9 +6,13 @@ import json
 import re
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from experiments.cli import main
+from fdrl_jax import make_program
+from tests.helpers import small_config
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 
@@ -33,3 +37,21 @@ def test_the_readme_snippet_runs_and_matches_fdrl_run(tmp_path, capsys):
     rows = [json.loads(line) for line in (tmp_path / "cli" / "metrics.jsonl").read_text().splitlines()]
     last = {r["seed"]: r["eval_return_clients"] for r in rows if r["round"] == 3}
     np.testing.assert_array_equal(np.asarray([last[0], last[1]], np.float32), np.asarray(metrics["eval_return"][:, 1]))
+
+
+def test_the_programs_pure_parts_compose_into_the_same_rounds():
+    # one run's run_init and run_round, jitted by the caller: the rounds that the program's chunk runs
+    program = make_program(small_config(method="Ours+QAvg", seeds=1, rounds=2, chunk_rounds=2))
+    key = program.init_args[0][0]
+    state, own = jax.jit(program.run_init)(key), []
+    for r in range(2):
+        state, metrics = jax.jit(program.run_round)(state, r)
+        own.append(metrics["eval_return"])
+    assert state.clients.agent.actor.masks is not None and own[0].shape == (program.config.clients,)
+    _, chunked = program.chunk(program.init(*program.init_args), 0)
+    # the chunk's one flat runs x clients vmap against one run's clients vmap: float rounding apart
+    np.testing.assert_allclose(np.stack(own), chunked["eval_return"][0], rtol=1e-5, atol=1e-4)
+    client = jax.tree.map(lambda x: x[0], state.clients)  # one client, stepped on its own
+    stepped, _ = jax.jit(program.client.step)(client, jnp.int32(program.config.td3.warmup_steps))
+    capacity = client.buffer.data.obs.shape[0]
+    assert int(stepped.buffer.ptr) == (int(client.buffer.ptr) + 1) % capacity  # one transition stored

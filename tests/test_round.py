@@ -11,7 +11,7 @@ from flax import traverse_util
 from fdrl_jax import sparse
 from fdrl_jax.communication import payload_bytes
 from fdrl_jax.config import SparseConfig, TD3Config
-from fdrl_jax.round import make_chunk_fn, make_federation
+from fdrl_jax.round import _make_chunk, _make_federation
 from fdrl_jax.strategies import average_network, make_strategy
 from tests.helpers import compiled_local_phase, copied_bytes, hlo_computations, key_data, make_env, small_config
 
@@ -49,9 +49,9 @@ def test_payload_bytes_dense_and_sparse_by_hand():
 
 def _run(config, rounds_per_chunk=2, seeds=1, flat=False):
     env = make_env(config)
-    fed = make_federation(config, env, make_strategy(config, env))
+    fed = _make_federation(config, env, make_strategy(config, env))
     traces = {"chunk": 0}
-    chunk_fn = make_chunk_fn(fed.round, rounds_per_chunk, config.rounds, fed.runs_round if flat else None)
+    chunk_fn = _make_chunk(fed.round, rounds_per_chunk, config.rounds, fed.runs_round if flat else None)
 
     def counted(state, start):
         traces["chunk"] += 1
@@ -142,7 +142,7 @@ def test_runs_round_on_one_flat_axis_equals_the_round_vmapped_over_runs(st_runs)
 def test_runs_init_equals_init_vmapped_over_runs(method, st, am):
     config = small_config(method=method, st=st, am=am)
     env = dataclasses.replace(make_env(config), noise_leaf=True)  # psi per run, as batched cells have it
-    fed = make_federation(config, env, make_strategy(config, env))
+    fed = _make_federation(config, env, make_strategy(config, env))
     keys, noise = jax.random.split(jax.random.key(3), 2), jnp.array([0.1, 0.3])
     nested = jax.jit(jax.vmap(fed.init))(keys, noise)
     chex.assert_trees_all_equal(key_data(jax.jit(fed.runs_init)(keys, noise)), key_data(nested))
@@ -168,7 +168,7 @@ def test_local_phase_in_segments_equals_scanning_the_step():
                           td3=TD3Config(hidden=16, batch_size=8, warmup_steps=10),
                           sparse=SparseConfig(sparsity=0.5, topology_interval=3, drop_fraction=0.3))
     env = make_env(config)
-    fed = make_federation(config, env, make_strategy(config, env))
+    fed = _make_federation(config, env, make_strategy(config, env))
     client = fed.client
     state = jax.jit(jax.vmap(fed.init))(jax.random.split(jax.random.key(5), 1)).clients
     state = jax.tree.map(lambda x: x[0], state)  # one run: (clients, ...)

@@ -10,10 +10,10 @@ from fdrl_jax import sparse
 from fdrl_jax.communication import payload_bytes
 from fdrl_jax.config import SparseConfig, TD3Config
 from fdrl_jax.networks import Features, SparseMLP
-from fdrl_jax.round import make_federation
+from fdrl_jax.round import _make_federation
 from fdrl_jax.strategies import make_strategy
 from fdrl_jax.strategies.sccd import head_variables, make_sccd, pseudo_features
-from fdrl_jax.td3 import make_td3
+from fdrl_jax.td3 import make_td3_for
 from tests.helpers import index, make_env, small_config
 
 
@@ -35,7 +35,7 @@ def sccd_round():
                           td3=TD3Config(hidden=8, batch_size=16, warmup_steps=4), sparse=SparseConfig(sparsity=0.5))
     env = make_env(config)
     strategy = make_strategy(config, env)
-    fed = make_federation(config, env, strategy)
+    fed = _make_federation(config, env, strategy)
     state = jax.jit(fed.init)(jax.random.key(0))
     state, _ = jax.jit(fed.round)(state, 0)
     return config, env, strategy, state
@@ -52,7 +52,7 @@ def test_every_clients_layer_budgets_are_exact_after_the_round(sccd_round):
 
 def test_split_critic_is_the_feature_block_then_the_head(sccd_round):
     config, env, _, state = sccd_round
-    td3 = make_td3(config, env.obs_dim, env.act_dim, env.max_action)
+    td3 = make_td3_for(config, env)
     critic = index(state.clients.agent.critic.variables, 0)
     assert set(critic["params"]) == {"features", "head"}
     obs, act = jax.random.normal(jax.random.key(3), (5, env.obs_dim)), jnp.zeros((5, env.act_dim))
@@ -103,7 +103,7 @@ def test_client_critic_round_pulls_the_heads_to_h_dist_and_late_actor_step(sccd_
     g = state.server["global"]
     shifted = jax.tree.map(lambda p: p + 0.05, g["head_dist"]["params"])
     global_payload = {"actor": g["actor"], "head": g["head"], "head_dist": {"params": shifted, "masks": g["head"]["masks"]}}
-    td3 = make_td3(config, env.obs_dim, env.act_dim, env.max_action)
+    td3 = make_td3_for(config, env)
     batch = jax.tree.map(lambda d: d[:12], client.buffer.data)
 
     def gap(c):

@@ -8,11 +8,11 @@ import pytest
 
 from fdrl_jax import sparse
 from fdrl_jax.config import SparseConfig, TD3Config
-from fdrl_jax.round import make_chunk_fn, make_federation
+from fdrl_jax.round import _make_chunk, _make_federation
 from fdrl_jax.strategies import make_afedpg, make_fedkl, make_frd, make_frl, make_strategy
 from fdrl_jax.strategies.afedpg import alpha_at, server_steps
 from fdrl_jax.strategies.fedkl import adapt, kl
-from fdrl_jax.td3 import make_td3
+from fdrl_jax.td3 import make_td3_for
 from tests.helpers import make_env, small_config
 
 
@@ -52,9 +52,9 @@ def test_fedkl_doubling_halving_rule_and_clamps():
 def test_fedkl_penalty_by_hand_and_adaptation_after_an_actor_step():
     config = small_config(method="FedKL", td3=TD3Config(hidden=8, batch_size=4, warmup_steps=2))
     env = make_env(config)
-    td3 = make_td3(config, env.obs_dim, env.act_dim, env.max_action)
+    td3 = make_td3_for(config, env)
     strategy = make_fedkl(policy_std=0.5, kl_target=1e-4, global_target=2e-4, beta=2.0, sigma=3.0)
-    fed_init = make_federation(config, env, strategy)
+    fed_init = _make_federation(config, env, strategy)
     client = jax.tree.map(lambda x: x[0], fed_init.init(jax.random.key(0)).clients)
     agent, fed = client.agent, client.fed
     obs = jax.random.normal(jax.random.key(1), (4, env.obs_dim))
@@ -87,7 +87,7 @@ def test_frd_averages_actions_and_distillation_pulls_each_actor_to_them():
     _, out = strategy.aggregate(None, {"actions": actions}, jnp.array([1.0, 1.0, 2.0]))
     np.testing.assert_allclose(out["actions"], [[3.5], [0.5]])  # weights 1/4, 1/4, 1/2
 
-    fed = make_federation(config, env, strategy)
+    fed = _make_federation(config, env, strategy)
     state = fed.init(jax.random.key(0))
     server = state.server
     assert server["public_states"].shape == (64, env.obs_dim)
@@ -95,7 +95,7 @@ def test_frd_averages_actions_and_distillation_pulls_each_actor_to_them():
     payloads = jax.vmap(strategy.upload, in_axes=(0, None))(state.clients, server)
     _, target = strategy.aggregate(server, payloads, jnp.ones(config.clients))
     target = {"actions": jnp.full_like(target["actions"], 0.7)}  # a target none of the actors meets
-    td3 = make_td3(config, env.obs_dim, env.act_dim, env.max_action)
+    td3 = make_td3_for(config, env)
 
     def gap(client):
         mu, _ = td3.actor.apply(client.agent.actor.variables, server["public_states"])
@@ -160,8 +160,8 @@ def test_every_variant_runs_on_pendulum_and_layer_budgets_stay_exact_every_round
     config = small_config(method=method, rounds=2, local_steps=8, td3=TD3Config(hidden=8, batch_size=4, warmup_steps=4),
                           sparse=SparseConfig(sparsity=0.5, topology_interval=3))
     env = make_env(config)
-    fed = make_federation(config, env, make_strategy(config, env))
-    chunk = jax.jit(make_chunk_fn(fed.round, 1, config.rounds))
+    fed = _make_federation(config, env, make_strategy(config, env))
+    chunk = jax.jit(_make_chunk(fed.round, 1, config.rounds))
     state = jax.jit(jax.vmap(fed.init))(jax.random.split(jax.random.key(0), 1))
     nets = lambda s: {n: getattr(s.clients.agent, n).masks for n in ("actor", "critic", "aux")
                       if getattr(s.clients.agent, n) is not None}
@@ -186,6 +186,6 @@ def test_qavg_keeps_or_empties_the_replay_buffers_after_a_round(reset):
     env = make_env(config)
     strategy = make_strategy(config, env)
     assert strategy.doc["replay"] == ("emptied after every round [code]" if reset else "kept across rounds [ours]")
-    fed = make_federation(config, env, strategy)
+    fed = _make_federation(config, env, strategy)
     state, _ = jax.jit(fed.round)(jax.jit(fed.init)(jax.random.key(0)), 0)
     np.testing.assert_array_equal(state.clients.buffer.size, 0 if reset else 6)

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 
 from envs.dynamic import DynamicEnv
 from fdrl_jax.strategies.base import Strategy, uniform_weights
-from fdrl_jax.td3 import adam_step, make_td3
+from fdrl_jax.td3 import adam_step, make_td3_for
 
 
 def sample_public_states(env: DynamicEnv, key: jax.Array, n: int) -> jax.Array:
@@ -40,7 +40,7 @@ def sample_public_states(env: DynamicEnv, key: jax.Array, n: int) -> jax.Array:
 def make_frd(config, env: DynamicEnv, average: str = "mean", public_states: int = 5000, distill_steps: int = 10,
              distill_batch: int = 256, coef: float = 1.0, seed: int = 12345) -> Strategy:
     del average  # nothing is averaged but actions
-    td3 = make_td3(config, env.obs_dim, env.act_dim, env.max_action)
+    td3 = make_td3_for(config, env)
 
     def init_server(clients):
         return {"public_states": sample_public_states(env, jax.random.key(seed), public_states)}

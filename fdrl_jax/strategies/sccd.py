@@ -38,7 +38,7 @@ from fdrl_jax.networks import Features, SparseMLP
 from fdrl_jax.replay import replay_sample
 from fdrl_jax.sparse import apply_masks
 from fdrl_jax.strategies.base import Strategy, average_network, broadcast_global_actor, uniform_weights
-from fdrl_jax.td3 import SparseNet, adam_step, make_td3, soft_update, td_target, update_actor
+from fdrl_jax.td3 import SparseNet, adam_step, make_td3_for, soft_update, td_target, update_actor
 
 
 def head_variables(critic_variables: dict) -> dict:
@@ -63,7 +63,7 @@ def make_sccd(config, env: DynamicEnv, average: str = "mean", td_weight: float =
               pseudo_samples: int = 256, distill_epochs: int = 10, distill_lr: float = 1e-3,
               distill_weight_decay: float = 1e-2, target_tau: float = 0.01,
               late_actor_fraction: float = 0.25) -> Strategy:
-    td3 = make_td3(config, env.obs_dim, env.act_dim, env.max_action)
+    td3 = make_td3_for(config, env)
     hidden, xi = config.td3.hidden, td3.q1.xi
     head_net = SparseMLP((hidden,), 1, xi)
     features_of, heads_apply = _split_critic(Features((hidden, hidden), xi), head_net)

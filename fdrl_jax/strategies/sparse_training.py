@@ -8,7 +8,7 @@ import jax.numpy as jnp
 
 from fdrl_jax import sparse
 from fdrl_jax.strategies.base import Strategy, is_network
-from fdrl_jax.td3 import AgentState, SparseNet
+from fdrl_jax.td3 import NETWORKS, AgentState, adopt_masks
 
 
 def budgets_from(masks_stacked) -> dict:
@@ -47,17 +47,6 @@ def with_sparse_training(strategy: Strategy, prune_mode: str = "layer") -> Strat
 def resync_masks(before: AgentState, after: AgentState) -> AgentState:
     """After adopting downloaded masks: Adam moments to 0 wherever a network's mask changed, and the
     targets gated by the new masks."""
-
-    def fix(old: SparseNet | None, new: SparseNet | None):
-        if new is None:
-            return None
-        keep = jax.tree.map(jnp.equal, old.masks, new.masks)
-        return new.replace(opt_state=sparse.reset_moments(new.opt_state, new.params, keep))
-
-    return after.replace(
-        actor=fix(before.actor, after.actor),
-        critic=fix(before.critic, after.critic),
-        aux=fix(before.aux, after.aux),
-        actor_target=sparse.apply_masks(after.actor_target, after.actor.masks),
-        critic_target=sparse.apply_masks(after.critic_target, after.critic.masks),
-    )
+    nets = {n: getattr(after, n) for n in NETWORKS if getattr(after, n) is not None}
+    keep = {n: jax.tree.map(jnp.equal, getattr(before, n).masks, net.masks) for n, net in nets.items()}
+    return adopt_masks(after, nets, keep)
