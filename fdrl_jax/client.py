@@ -16,6 +16,7 @@ from envs.dynamic import DynamicEnv, EpisodeState
 from fdrl_jax import sparse
 from fdrl_jax.auxiliary import update_aux
 from fdrl_jax.config import Config, buffer_capacity, local_steps
+from fdrl_jax.evaluation import evaluate
 from fdrl_jax.replay import Batch, ReplayBuffer, replay_add, replay_init, replay_sample
 from fdrl_jax.strategies.base import Strategy
 from fdrl_jax.td3 import (NETWORKS, TD3, AgentState, SparseNet, adopt_masks, init_agent, make_td3_for, update_actor,
@@ -44,6 +45,9 @@ class ClientFns(NamedTuple):
     # both also take `reset_axis=`: the name of a vmapped clients axis bound by the caller (DynamicEnv.step)
     step: Callable[[ClientState, jax.Array], tuple[ClientState, dict]]
     local_phase: Callable[[ClientState, jax.Array], tuple[ClientState, dict]]
+    # evaluate(actor variables, centre, key, eval_env) -> the return of `env.eval_episodes` episodes of
+    # `actor` on the client's own evaluation environment (`fdrl_jax.evaluation.evaluate`)
+    evaluate: Callable[..., jax.Array]
 
 
 def _zeros_metrics() -> dict:
@@ -109,7 +113,10 @@ def make_client_update(config: Config, env: DynamicEnv, strategy: Strategy) -> C
             out[name + "_n"] = n
         return client, out
 
-    return ClientFns(td3, _make_init(config, env, strategy, td3), step, local_phase)
+    def evaluate_actor(actor: dict, centre: Any, key: jax.Array, like: EpisodeState) -> jax.Array:
+        return evaluate(td3, env, actor, centre, key, config.env.eval_episodes, like)
+
+    return ClientFns(td3, _make_init(config, env, strategy, td3), step, local_phase, evaluate_actor)
 
 
 def _make_init(config: Config, env: DynamicEnv, strategy: Strategy, td3: TD3) -> Callable[..., ClientState]:

@@ -1,8 +1,9 @@
 """Honest communication accounting: bytes of a payload, dense and in a sparse encoding.
 
-Dense: every entry at its dtype. Sparse: for each masked kernel, the active values plus their positions,
-as whichever is smaller of a bitmask (n/8 bytes) or index list (2 bytes an index up to 65,536 entries,
-4 above); unmasked leaves (biases, distillation targets, ...) are sent dense in both encodings.
+Dense: every entry at its dtype. Sparse: for each masked kernel, the active values (and any non-zero
+outside the mask, with the mask then as bits) plus their positions, as whichever is smaller of a bitmask
+(n/8 bytes) or index list (2 bytes an index up to 65,536 entries, 4 above); unmasked leaves (biases,
+distillation targets, ...) are sent dense in both encodings. `fdrl_jax.flower.codec` sends this encoding.
 """
 from __future__ import annotations
 
@@ -33,10 +34,15 @@ def payload_bytes(payload: dict) -> tuple[jax.Array, jax.Array]:
             if path not in masks:
                 sparse = sparse + p.size * p.dtype.itemsize
                 continue
-            nnz = jnp.sum(masks[path]).astype(jnp.float32)
+            # the kept values: inside the mask, and any non-zero outside it (AFedPG's change of a dropped
+            # weight), which then also needs the mask itself as bits
+            support = masks[path] | (p != 0)
+            nnz = jnp.sum(support).astype(jnp.float32)
             per_layer = p.shape[-2] * p.shape[-1]
             index_bytes = 2 if per_layer <= 65536 else 4
             layers = p.size // per_layer
-            positions = jnp.minimum(layers * -(-per_layer // 8), nnz * index_bytes)
-            sparse = sparse + nnz * p.dtype.itemsize + positions
+            bits = layers * -(-per_layer // 8)
+            positions = jnp.minimum(bits, nnz * index_bytes)
+            mask_bits = jnp.where(jnp.any(support & ~masks[path]), bits, 0)
+            sparse = sparse + nnz * p.dtype.itemsize + positions + mask_bits
     return jnp.asarray(dense, jnp.float32), sparse

@@ -23,7 +23,6 @@ from envs.dynamic import DynamicEnv
 from fdrl_jax.client import ClientFns, ClientState, make_client_update
 from fdrl_jax.communication import payload_bytes
 from fdrl_jax.config import Config, local_steps
-from fdrl_jax.evaluation import evaluate
 from fdrl_jax.sharding import CLIENTS
 from fdrl_jax.strategies.base import Strategy
 
@@ -108,9 +107,6 @@ def _make_federation(config: Config, env: DynamicEnv, strategy: Strategy) -> _Fe
 
     exchange = _make_exchange(strategy, k)
 
-    def eval_one(actor, centre, key, like):
-        return evaluate(client.td3, env, actor, centre, key, config.env.eval_episodes, like)
-
     def make_round(lead: int, shared_reset: bool):
         """The round over `lead` leading axes: 1 = one run's clients, 2 = runs x clients. `shared_reset`:
         the clients' env steps share one reset conditional. Not for `round`: under an outer vmap over runs
@@ -124,7 +120,7 @@ def _make_federation(config: Config, env: DynamicEnv, strategy: Strategy) -> _Fe
             clients, train = local(state.clients, t0)
             clients, server, actors, comm = per_run(exchange)(clients, state.server)
             eval_keys = per_run(lambda key: jax.random.split(jax.random.fold_in(key, round_index), k))(state.key)
-            returns = _vmap_flat(eval_one, (0, 0, 0, 0), lead)(actors, clients.centre, eval_keys, clients.eval_env)
+            returns = _vmap_flat(client.evaluate, (0, 0, 0, 0), lead)(actors, clients.centre, eval_keys, clients.eval_env)
             metrics = {"eval_return": returns, **train, **comm}  # (K,) each, after any runs axis
             return FedState(clients, server, state.key), metrics
 
@@ -133,15 +129,29 @@ def _make_federation(config: Config, env: DynamicEnv, strategy: Strategy) -> _Fe
     return _Federation(client, init, make_round(1, shared_reset=False), make_round(2, shared_reset=True), runs_init)
 
 
+def server_step(strategy: Strategy, server: Any, payloads: dict, weights: jax.Array) -> tuple[Any, dict]:
+    """The server's part of a round: aggregation of the stacked uploads (+ ST's top-k pruning, inside
+    the ST strategy's `aggregate`) and the strategy's commit; returns (server, global payload)."""
+    server, global_payload = strategy.aggregate(server, payloads, weights)
+    return strategy.commit(server, global_payload, payloads)
+
+
+def client_download(strategy: Strategy, client: ClientState, global_payload: dict, server: Any) -> ClientState:
+    """One client's part after the server's: adopt the global payload (ST re-syncs masks and moments
+    there) and the strategy's local steps on it (FRD's and SCCD's distillation)."""
+    client = strategy.download(client, global_payload, server)
+    if strategy.after_download is not None:
+        client = strategy.after_download(client, global_payload, server)
+    return client
+
+
 def _make_exchange(strategy: Strategy, k: int) -> Callable:
     def exchange(clients: ClientState, server):
         """One run's upload, aggregation (+ ST's pruning), broadcast and download; the actors to evaluate."""
         payloads = jax.vmap(strategy.upload, in_axes=(0, None))(clients, server)
-        server, global_payload = strategy.aggregate(server, payloads, strategy.weights(clients))
-        server, global_payload = strategy.commit(server, global_payload, payloads)
-        clients = jax.vmap(strategy.download, in_axes=(0, None, None))(clients, global_payload, server)
-        if strategy.after_download is not None:
-            clients = jax.vmap(strategy.after_download, in_axes=(0, None, None))(clients, global_payload, server)
+        server, global_payload = server_step(strategy, server, payloads, strategy.weights(clients))
+        clients = jax.vmap(functools.partial(client_download, strategy), in_axes=(0, None, None))(
+            clients, global_payload, server)
         up_dense, up_sparse = jax.vmap(payload_bytes)(payloads)
         down_dense, down_sparse = payload_bytes(global_payload)
         comm = {

@@ -10,6 +10,7 @@ from flax import traverse_util
 
 from fdrl_jax import sparse
 from fdrl_jax.communication import payload_bytes
+from fdrl_jax.flower.codec import decode, encode, wire_bytes
 from fdrl_jax.config import SparseConfig, TD3Config
 from fdrl_jax.round import _make_chunk, _make_federation
 from fdrl_jax.strategies import average_network, make_strategy
@@ -45,6 +46,15 @@ def test_payload_bytes_dense_and_sparse_by_hand():
     assert float(dense) == 4 * (100 + 10 + 5)
     # 7 values + min(bitmask 13 bytes, 7 two-byte indices = 14) + dense bias + dense extra
     assert float(sparse_bytes) == 4 * 7 + 13 + 4 * 10 + 4 * 5
+    # a non-zero outside the mask (AFedPG's change of a dropped weight) is sent too, and the mask with it
+    payload["net"]["params"]["l"]["kernel"] = payload["net"]["params"]["l"]["kernel"].at[5, 5].set(0.5)
+    _, with_outside = payload_bytes(payload)
+    assert float(with_outside) == 4 * 8 + 13 + 13 + 4 * 10 + 4 * 5  # 8 values, their positions, the mask
+    arrays = encode(payload, sparse=True)
+    assert wire_bytes(arrays) == float(with_outside) and arrays["net/params/l/kernel#values"].shape == (8,)
+    back = decode(arrays, payload)
+    np.testing.assert_array_equal(back["net"]["masks"]["l"]["kernel"], payload["net"]["masks"]["l"]["kernel"])
+    np.testing.assert_array_equal(back["net"]["params"]["l"]["kernel"], payload["net"]["params"]["l"]["kernel"])
 
 
 def _run(config, rounds_per_chunk=2, seeds=1, flat=False):

@@ -1,0 +1,81 @@
+"""A round through Flower against the compiled round, on this machine, and the bytes of a round.
+
+    python benchmarks/flower_round.py [--flags "--task pendulum --method Ours+QAvg --clients 2"]
+                                      [--rounds 5] [--out flower_round.json]
+
+The compiled round: `make_program` of the configuration (one run), one round per call, timed after a
+warm-up call (median over `--rounds` calls). Through Flower: a SuperLink and K SuperNodes on loopback
+(`experiments/flower_local.py`), one `flwr run` to fill JAX's compilation cache, then a run of `--rounds`
+rounds whose per-round wall times the ServerApp records (median). Bytes per client and round: dense,
+fdrl_jax's sparse count, and what the Flower app sent.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import jax
+
+from experiments.cli import run_config
+from experiments.flower_local import LocalFederation
+from fdrl_jax import make_program
+
+
+def compiled_round_s(config, rounds: int) -> float:
+    program = make_program(config.replace(seeds=1, chunk_rounds=1, rounds=rounds + 1))
+    state = program.init(*program.init_args)
+    state, metrics = program.chunk(state, 0)  # compile and warm up
+    jax.block_until_ready(metrics)
+    times = []
+    for r in range(1, rounds + 1):
+        t0 = time.perf_counter()
+        state, metrics = program.chunk(state, r)
+        jax.block_until_ready(metrics)
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def flower_rows(flags: str, rounds: int, folder: Path, nodes: int) -> list[dict]:
+    env = {"FDRL_COMPILE_CACHE": str(folder / "xla")}
+    with LocalFederation(nodes, folder, env=env) as fed:
+        for name, n in (("warm", 2), ("timed", rounds)):
+            done = fed.run({"flags": f"{flags} --rounds {n}", "out": str(folder / name), "reply-timeout": 900})
+            if done.returncode != 0 or not (folder / name / "status.json").exists():
+                raise SystemExit(f"flwr run failed:\n{done.output[-3000:]}")
+    return [json.loads(line) for line in (folder / "timed" / "metrics.jsonl").read_text().splitlines()]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--flags", default="--task pendulum --method Ours+QAvg --clients 2")
+    parser.add_argument("--rounds", type=int, default=5)
+    parser.add_argument("--out", default=None)
+    args = parser.parse_args()
+    config = run_config(args.flags.split())
+    compiled = compiled_round_s(config, args.rounds)
+    with tempfile.TemporaryDirectory() as tmp:
+        rows = flower_rows(args.flags, args.rounds, Path(tmp), config.clients)
+    flower = statistics.median(r["wall_s"] for r in rows)
+    last = rows[-1]
+    result = {
+        "flags": args.flags, "rounds": args.rounds, "device": str(jax.devices()[0]),
+        "compiled_s_per_round": compiled, "flower_s_per_round": flower, "flower_over_compiled": flower / compiled,
+        "upload_bytes_per_client": {k: last[f"upload_bytes_{k}"][0] for k in ("dense", "sparse", "sent")},
+        "download_bytes_per_client": {k: last[f"download_bytes_{k}"] for k in ("dense", "sparse", "sent")},
+    }
+    print(f"{args.flags}, {args.rounds} rounds, {result['device']}")
+    print(f"  compiled round {compiled:.3f} s; through Flower {flower:.2f} s per round ({flower / compiled:.0f}x)")
+    for way in ("upload", "download"):
+        b = result[f"{way}_bytes_per_client"]
+        print(f"  {way} per client and round: dense {b['dense']:.0f} B, sparse (fdrl_jax's count) "
+              f"{b['sparse']:.0f} B, sent {b['sent']:.0f} B")
+    if args.out:
+        Path(args.out).write_text(json.dumps(result, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()

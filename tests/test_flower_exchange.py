@@ -1,0 +1,98 @@
+"""The client's and the server's parts of a deployed round (fdrl_jax.flower: roles, exchange, codec),
+driven in one process through the arrays that Flower's records carry: the same global model as the
+compiled program's round, and payloads that decode to what was encoded."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fdrl_jax import Config, SparseConfig, TD3Config, make_program, validate
+from fdrl_jax.communication import payload_bytes
+from fdrl_jax.flower.codec import CodecError, decode, encode, named_leaves, wire_bytes
+from fdrl_jax.flower.exchange import broadcast, client_message, read_broadcast, serve
+from fdrl_jax.flower.roles import make_client_role, make_server_role
+from tests.helpers import key_data
+
+SMALL = dict(task="pendulum", clients=2, rounds=3, local_steps=12,
+             td3=TD3Config(hidden=8, batch_size=8, warmup_steps=6), sparse=SparseConfig(topology_interval=6))
+
+
+def _deployed(config):
+    """`serve` with every client's messages handled in this process: (server, global payload, rows, roles)."""
+    clients = [make_client_role(config, i) for i in range(config.clients)]
+    saved = [None] * config.clients
+
+    def send(round_index, message, final):
+        replies = []
+        for i in reversed(range(config.clients)):  # replies come in any order
+            saved[i], reply = client_message(clients[i], saved[i], round_index, message, final)
+            replies.append(reply)
+        return replies
+
+    rows = []
+    server, global_payload = serve(make_server_role(config), config.rounds, send, lambda r, row: rows.append(row))
+    return server, global_payload, rows, clients
+
+
+def _program_rounds(config):
+    program = make_program(config.replace(seeds=1))
+    state, returns = jax.jit(program.run_init)(program.init_args[0][0]), []
+    for r in range(config.rounds):
+        state, metrics = jax.jit(program.run_round)(state, r)
+        returns.append(np.asarray(metrics["eval_return"]))
+    return state, np.stack(returns), metrics
+
+
+@pytest.mark.parametrize("method", ["Ours+QAvg", "FedKL"])
+def test_deployed_rounds_give_the_programs_global_model(method):
+    config = validate(Config(method=method, **SMALL))
+    server, global_payload, rows, _ = _deployed(config)
+    state, returns, last = _program_rounds(config)
+    # each client's update runs alone here and vmapped with the others there: float rounding apart
+    for ours, theirs in zip(jax.tree.leaves(key_data(server)), jax.tree.leaves(key_data(state.server))):
+        np.testing.assert_allclose(np.asarray(ours), np.asarray(theirs), rtol=1e-5, atol=1e-6)
+    assert [row["round"] for row in rows] == [0, 1, 2]
+    np.testing.assert_allclose([row["eval_return"] for row in rows], returns, rtol=1e-4, atol=1e-3)
+    # bytes: fdrl_jax's own count of each payload, and what was sent
+    assert rows[-1]["upload_bytes_sparse"] == pytest.approx(np.asarray(last["upload_bytes_sparse"]).tolist())
+    assert rows[-1]["download_bytes_dense"] == pytest.approx(float(last["download_bytes_dense"][0]))
+    sent, counted = rows[-1]["upload_bytes_sent"][0], rows[-1]["upload_bytes_sparse"][0]
+    if config.st:  # kept weights and their positions only: within rounding of fdrl_jax's count
+        assert sent < rows[-1]["upload_bytes_dense"][0] and abs(sent - counted) <= 0.02 * counted
+    else:  # dense: the parameters, no mask (fdrl_jax's sparse count adds positions even for full masks)
+        assert sent == rows[-1]["upload_bytes_dense"][0] < counted
+
+
+def test_payloads_decode_to_what_was_encoded_and_bad_records_are_named():
+    config = Config(method="Ours+QAvg", **SMALL)
+    role = make_client_role(config, 1)
+    client, server, run_key = role.init()
+    client, payload, _ = role.train(client, server, 0)
+    for sparse in (False, True):
+        arrays = encode(payload, sparse)
+        back = decode(arrays, role.payload_like)
+        jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)), back, payload)
+        assert wire_bytes(arrays) <= float(payload_bytes(payload)[0]) + 1024  # masks at most as bits
+    sparse_arrays = encode(payload, True)
+    kernel = "actor/params/SparseMLP_0/SparseDense_0/kernel"
+    kept = int(np.asarray(payload["actor"]["masks"]["SparseMLP_0"]["SparseDense_0"]["kernel"]).sum())
+    assert sparse_arrays[f"{kernel}#values"].shape == (kept,) and kernel not in sparse_arrays
+    with pytest.raises(CodecError, match=f"^{kernel}#values: {kept - 1} values for {kept} kept positions"):
+        decode({**sparse_arrays, f"{kernel}#values": sparse_arrays[f"{kernel}#values"][1:]}, role.payload_like)
+    with pytest.raises(CodecError, match="^critic/params/.*: missing"):
+        decode({n: a for n, a in sparse_arrays.items() if not n.startswith("critic/params")}, role.payload_like)
+    with pytest.raises(CodecError, match="^stray: not part of the expected tree"):
+        decode({**sparse_arrays, "stray": np.zeros(1)}, role.payload_like)
+    # the server's broadcast: QAvg's server state is the global model itself, sent once
+    message = broadcast(payload, {"global": payload, "k": jnp.int32(3)}, sparse=True)
+    assert message.aliases and set(message.aliases.values()) <= set(named_leaves(payload))
+    assert not any(n.startswith("server/global") for n in message.arrays) and "server/k" in message.arrays
+    got, got_server = read_broadcast(message, role.payload_like, jax.eval_shape(lambda: {"global": payload,
+                                                                                          "k": jnp.int32(0)}))
+    jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)), got_server["global"], got)
+    assert int(got_server["k"]) == 3
+
+
+def test_a_client_index_outside_the_federation_is_refused():
+    with pytest.raises(ValueError, match=r"^client index: got 2; a federation of 2 clients has indices 0..1$"):
+        make_client_role(Config(method="QAvg", **SMALL), 2)
