@@ -136,12 +136,17 @@ def server_step(strategy: Strategy, server: Any, payloads: dict, weights: jax.Ar
     return strategy.commit(server, global_payload, payloads)
 
 
+def download_steps(strategy: Strategy) -> list[Callable]:
+    """One client's steps after the server's, each `(client, global payload, server) -> client`: adopt the
+    global payload (ST re-syncs masks and moments there), then the strategy's local steps on it (FRD's and
+    SCCD's distillation)."""
+    return [strategy.download] + ([strategy.after_download] if strategy.after_download is not None else [])
+
+
 def client_download(strategy: Strategy, client: ClientState, global_payload: dict, server: Any) -> ClientState:
-    """One client's part after the server's: adopt the global payload (ST re-syncs masks and moments
-    there) and the strategy's local steps on it (FRD's and SCCD's distillation)."""
-    client = strategy.download(client, global_payload, server)
-    if strategy.after_download is not None:
-        client = strategy.after_download(client, global_payload, server)
+    """`download_steps` of one client, in turn."""
+    for step in download_steps(strategy):
+        client = step(client, global_payload, server)
     return client
 
 
@@ -150,8 +155,8 @@ def _make_exchange(strategy: Strategy, k: int) -> Callable:
         """One run's upload, aggregation (+ ST's pruning), broadcast and download; the actors to evaluate."""
         payloads = jax.vmap(strategy.upload, in_axes=(0, None))(clients, server)
         server, global_payload = server_step(strategy, server, payloads, strategy.weights(clients))
-        clients = jax.vmap(functools.partial(client_download, strategy), in_axes=(0, None, None))(
-            clients, global_payload, server)
+        for step in download_steps(strategy):  # one vmap each: one vmap of both fuses otherwise, an ulp apart
+            clients = jax.vmap(step, in_axes=(0, None, None))(clients, global_payload, server)
         up_dense, up_sparse = jax.vmap(payload_bytes)(payloads)
         down_dense, down_sparse = payload_bytes(global_payload)
         comm = {

@@ -43,7 +43,8 @@ def _program_rounds(config):
     return state, np.stack(returns), metrics
 
 
-@pytest.mark.parametrize("method", ["Ours+QAvg", "FedKL"])
+# Ours+X through ST's sparse payloads; a dense method with sample weights in the slow tier
+@pytest.mark.parametrize("method", ["Ours+QAvg", pytest.param("FedKL", marks=pytest.mark.slow)])
 def test_deployed_rounds_give_the_programs_global_model(method):
     config = validate(Config(method=method, **SMALL))
     server, global_payload, rows, _ = _deployed(config)

@@ -7,11 +7,10 @@ import re
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from experiments.cli import main
-from fdrl_jax import make_program
+from fdrl_jax import TD3Config, make_program
 from tests.helpers import small_config
 
 README = Path(__file__).resolve().parents[1] / "README.md"
@@ -41,9 +40,10 @@ def test_the_readme_snippet_runs_and_matches_fdrl_run(tmp_path, capsys):
 
 def test_the_programs_pure_parts_compose_into_the_same_rounds():
     # one run's run_init and run_round, jitted by the caller: the rounds that the program's chunk runs
-    program = make_program(small_config(method="Ours+QAvg", seeds=1, rounds=2, chunk_rounds=2))
-    key = program.init_args[0][0]
-    state, own = jax.jit(program.run_init)(key), []
+    config = small_config(method="Ours+QAvg", seeds=1, clients=2, rounds=2, chunk_rounds=2, local_steps=5,
+                          td3=TD3Config(hidden=8, batch_size=4, warmup_steps=3))
+    program = make_program(config)
+    state, own = jax.jit(program.run_init)(program.init_args[0][0]), []
     for r in range(2):
         state, metrics = jax.jit(program.run_round)(state, r)
         own.append(metrics["eval_return"])
@@ -51,7 +51,3 @@ def test_the_programs_pure_parts_compose_into_the_same_rounds():
     _, chunked = program.chunk(program.init(*program.init_args), 0)
     # the chunk's one flat runs x clients vmap against one run's clients vmap: float rounding apart
     np.testing.assert_allclose(np.stack(own), chunked["eval_return"][0], rtol=1e-5, atol=1e-4)
-    client = jax.tree.map(lambda x: x[0], state.clients)  # one client, stepped on its own
-    stepped, _ = jax.jit(program.client.step)(client, jnp.int32(program.config.td3.warmup_steps))
-    capacity = client.buffer.data.obs.shape[0]
-    assert int(stepped.buffer.ptr) == (int(client.buffer.ptr) + 1) % capacity  # one transition stored

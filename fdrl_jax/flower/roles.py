@@ -17,6 +17,7 @@ aggregation weights read.
 """
 from __future__ import annotations
 
+import functools
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -24,7 +25,7 @@ import jax.numpy as jnp
 
 from fdrl_jax.client import ClientState
 from fdrl_jax.communication import payload_bytes
-from fdrl_jax.config import Config, local_steps
+from fdrl_jax.config import Config, local_steps, validate
 from fdrl_jax.program import Program, make_program
 from fdrl_jax.replay import ReplayBuffer
 from fdrl_jax.round import client_download, server_step
@@ -75,33 +76,43 @@ def _shapes(program: Program) -> tuple[ClientState, Any, dict, dict]:
     return client, server, payload, global_payload
 
 
-def make_client_role(config: Config, index: int) -> ClientRole:
+@functools.lru_cache(maxsize=4)
+def _client_parts(config: Config) -> tuple:
+    """The jitted parts that every client of `config` shares, the client index a traced argument: the
+    clients of one process (tests, benchmarks) compile them once."""
     program = one_run(config)
     k, strategy, fns = program.config.clients, program.strategy, program.client
-    if not 0 <= index < k:
-        raise ValueError(f"client index: got {index}; a federation of {k} clients has indices 0..{k - 1}")
-    key, n_local = program.init_args[0][0], local_steps(program.config)
+    key = program.init_args[0][0]
 
     @jax.jit
-    def init():
+    def init(index):
         state = program.run_init(key)
         return jax.tree.map(lambda x: x[index], state.clients), state.server, state.key
 
-    local, upload = jax.jit(fns.local_phase), jax.jit(strategy.upload)
-
-    def train(client, server, round_index):
-        client, metrics = local(client, jnp.int32(round_index * n_local))
-        return client, upload(client, server), metrics
-
     @jax.jit
-    def evaluate(client, server, run_key, round_index):
+    def evaluate(client, server, run_key, round_index, index):
         one = jax.tree.map(lambda x: x[None], client)  # eval_actor is written for the clients axis
         actor = jax.tree.map(lambda x: x[0], strategy.eval_actor(server, one))
         eval_key = jax.random.split(jax.random.fold_in(run_key, round_index), k)[index]
         return fns.evaluate(actor, client.centre, eval_key, client.eval_env)
 
     adopt = jax.jit(lambda client, global_payload, server: client_download(strategy, client, global_payload, server))
-    return ClientRole(index, program, init, train, adopt, evaluate, *_shapes(program))
+    return program, init, jax.jit(fns.local_phase), jax.jit(strategy.upload), adopt, evaluate, _shapes(program)
+
+
+def make_client_role(config: Config, index: int) -> ClientRole:
+    program, init, local, upload, adopt, evaluate, shapes = _client_parts(validate(config))
+    k, n_local = program.config.clients, local_steps(program.config)
+    if not 0 <= index < k:
+        raise ValueError(f"client index: got {index}; a federation of {k} clients has indices 0..{k - 1}")
+
+    def train(client, server, round_index):
+        client, metrics = local(client, jnp.int32(round_index * n_local))
+        return client, upload(client, server), metrics
+
+    return ClientRole(index, program, lambda: init(jnp.int32(index)), train, adopt,
+                      lambda client, server, run_key, r: evaluate(client, server, run_key, jnp.int32(r), jnp.int32(index)),
+                      *shapes)
 
 
 def make_server_role(config: Config) -> ServerRole:
