@@ -8,6 +8,7 @@ benchmark start; the README gives the same commands to type, on one machine or s
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import signal
 import socket
@@ -78,6 +79,11 @@ class LocalFederation:
         done = subprocess.run([_tool("flwr"), "run", str(APP), CONNECTION, "--run-config", overrides, "--stream"],
                               capture_output=True, text=True, env=self.env, timeout=timeout_s)
         return FlowerRun(done.returncode, done.stdout + done.stderr, time.perf_counter() - t0)
+
+    def node_id(self, index: int) -> int | None:
+        """SuperNode `index`'s node ID, as its log reports it once registered (None before)."""
+        found = re.search(r"SuperNode ID: (\d+)", (self.folder / f"supernode{index}.log").read_text())
+        return int(found.group(1)) if found else None
 
     def kill_node(self, index: int) -> None:
         """SIGKILL SuperNode `index` and the ClientApp processes it started (a machine that dies)."""

@@ -55,6 +55,8 @@ def test_three_rounds_through_flower_give_the_programs_global_model_and_a_lost_n
         out = tmp_path / "lost"
         import threading
 
+        killed = fed.node_id(1)  # the server numbers the clients by node ID, so find which client it is
+
         def kill_after_first_round():
             while not (out / "metrics.jsonl").exists() or not (out / "metrics.jsonl").read_text().strip():
                 time.sleep(0.5)
@@ -67,7 +69,7 @@ def test_three_rounds_through_flower_give_the_programs_global_model_and_a_lost_n
         # the SuperLink answers for a node that stopped beating ("Node Unavailable"), or the reply timeout ends
         status = json.loads((out / "status.json").read_text())
         assert status["status"] == "failed" and status["error"].startswith("round 3: "), status
-        assert "client 1 (node " in status["error"], status
+        assert killed is not None and f"(node {killed})" in status["error"], status
         assert f"fdrl flower: error: {status['error']}" in lost.output
         assert len((out / "metrics.jsonl").read_text().splitlines()) == 1  # round 1 as it finished
         assert lost.seconds < 400
