@@ -1,6 +1,6 @@
 """A round through Flower against the compiled round, on this machine, and the bytes of a round.
 
-    python benchmarks/flower_round.py [--flags "--task pendulum --method Ours+QAvg --clients 2"]
+    python benchmarks/flower_round.py [--flags "--task pendulum --method Ours+QAvg --clients 2 --td3.warmup-steps 100"]
                                       [--rounds 5] [--out flower_round.json]
 
 The compiled round: `make_program` of the configuration (one run), one round per call, timed after a
@@ -51,7 +51,7 @@ def flower_rows(flags: str, rounds: int, folder: Path, nodes: int) -> list[dict]
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--flags", default="--task pendulum --method Ours+QAvg --clients 2")
+    parser.add_argument("--flags", default="--task pendulum --method Ours+QAvg --clients 2 --td3.warmup-steps 100")
     parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--out", default=None)
     args = parser.parse_args()

@@ -66,11 +66,25 @@ class LocalFederation:
         self.link = self._start("superlink", [_tool("flower-superlink"), "--insecure", "--port", str(self.port),
                                               "--database", str(self.folder / "superlink.db"),
                                               "--disable-runtime-dependency-installation"])
+        self._wait_for_link()
         for i in range(self.n_nodes):
             self.nodes.append(self._start(f"supernode{i}", [
                 _tool("flower-supernode"), "--insecure", "--superlink", f"127.0.0.1:{self.port}",
                 "--port", str(_free_port())]))
         return self
+
+    def _wait_for_link(self, timeout_s: float = 60.0) -> None:
+        """Until the SuperLink accepts connections on its port (a `flwr run` before that is refused)."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self.link.poll() is not None:
+                raise RuntimeError(f"flower-superlink exited with status {self.link.returncode}; see "
+                                   f"{self.folder / 'superlink.log'}")
+            with socket.socket() as s:
+                if s.connect_ex(("127.0.0.1", self.port)) == 0:
+                    return
+            time.sleep(0.2)
+        raise RuntimeError(f"flower-superlink did not listen on port {self.port} within {timeout_s:.0f} s")
 
     def run(self, run_config: dict, timeout_s: float = 900) -> FlowerRun:
         """`flwr run flower` with `run_config` (values as TOML: strings quoted here), its logs streamed."""
