@@ -45,8 +45,13 @@ def named_leaves(tree: Any) -> dict[str, Any]:
     return named
 
 
-def _is_key(x: Any) -> bool:
+def is_key(x: Any) -> bool:
     return jnp.issubdtype(x.dtype, jax.dtypes.prng_key)
+
+
+def host_array(x: Any) -> np.ndarray:
+    """A leaf on the host as NumPy: a typed PRNG key as its raw key data."""
+    return np.asarray(jax.random.key_data(x) if is_key(x) else x)
 
 
 def _network_kernels(tree: Any) -> dict[str, str]:
@@ -79,7 +84,7 @@ def encode(tree: Any, sparse: bool = False) -> dict[str, np.ndarray]:
     """{name: array} of every leaf of `tree` (on the host). `sparse`: network kernels as kept values and
     positions (above); full masks are left out in either case."""
     named = named_leaves(tree)
-    leaves = {n: np.asarray(jax.random.key_data(x)) if _is_key(x) else np.asarray(x) for n, x in named.items()}
+    leaves = {n: host_array(x) for n, x in named.items()}
     out = {}
     kernels = _network_kernels(tree)
     masks = set(kernels.values())
@@ -99,7 +104,7 @@ def encode(tree: Any, sparse: bool = False) -> dict[str, np.ndarray]:
             else:
                 out[name], out[f"{kernels[name]}#bits"] = x, np.packbits(mask.reshape(-1))
             continue
-        out[f"{name}#key" if _is_key(named[name]) else name] = x
+        out[f"{name}#key" if is_key(named[name]) else name] = x
     return out
 
 
@@ -158,7 +163,7 @@ def decode(arrays: dict[str, np.ndarray], like: Any) -> Any:
             dense[positions] = kept
             values[name] = dense
             used.add(f"{name}#values")
-        elif _is_key(leaf):
+        elif is_key(leaf):
             data = arrays.get(f"{name}#key")
             if data is None:
                 raise CodecError(f"{name}#key: missing")

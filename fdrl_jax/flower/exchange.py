@@ -18,7 +18,7 @@ from typing import Any, Callable, NamedTuple
 import jax
 import numpy as np
 
-from fdrl_jax.flower.codec import decode, encode, named_leaves, wire_bytes
+from fdrl_jax.flower.codec import decode, encode, host_array, is_key, named_leaves, wire_bytes
 from fdrl_jax.flower.roles import ClientRole, ServerRole, payload_sizes
 
 
@@ -38,21 +38,17 @@ class Broadcast(NamedTuple):
     aliases: dict[str, str]
 
 
-def _host(x: Any) -> np.ndarray:
-    return np.asarray(jax.random.key_data(x) if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) else x)
-
-
 def broadcast(global_payload: dict, server: Any, sparse: bool) -> Broadcast:
     """`global_payload` encoded (sparse under ST) and `server` dense, each leaf of `server` that equals
     a leaf of the global payload sent as an alias of it (QAvg's server holds the global model itself)."""
     arrays = {f"global/{n}": a for n, a in encode(global_payload, sparse).items()}
-    sent = {n: _host(x) for n, x in named_leaves(global_payload).items()}
+    sent = {n: host_array(x) for n, x in named_leaves(global_payload).items()}
     aliases, rest = {}, {}
     for name, leaf in named_leaves(server).items():
-        x = _host(leaf)
-        same = next((g for g, y in sent.items() if y.shape == x.shape and y.dtype == x.dtype and np.array_equal(x, y)),
-                    None)
-        if same is not None and not jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key):
+        x = host_array(leaf)
+        same = next((g for g, y in sent.items()
+                     if y.shape == x.shape and y.dtype == x.dtype and np.array_equal(x, y)), None)
+        if same is not None and not is_key(leaf):
             aliases[name] = same
         else:
             rest[name] = leaf
@@ -70,7 +66,8 @@ def read_broadcast(message: Broadcast, global_like: dict, server_like: Any) -> t
     adopted = named_leaves(global_payload)
     template = named_leaves(server_like)
     rest = decode(_strip(message.arrays, "server/"), {n: t for n, t in template.items() if n not in message.aliases})
-    leaves = [adopted[message.aliases[n]].astype(t.dtype) if n in message.aliases else rest[n] for n, t in template.items()]
+    leaves = [adopted[message.aliases[n]].astype(t.dtype) if n in message.aliases else rest[n]
+              for n, t in template.items()]
     return global_payload, jax.tree.unflatten(jax.tree.structure(server_like), leaves)
 
 

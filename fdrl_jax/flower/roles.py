@@ -110,9 +110,10 @@ def make_client_role(config: Config, index: int) -> ClientRole:
         client, metrics = local(client, jnp.int32(round_index * n_local))
         return client, upload(client, server), metrics
 
-    return ClientRole(index, program, lambda: init(jnp.int32(index)), train, adopt,
-                      lambda client, server, run_key, r: evaluate(client, server, run_key, jnp.int32(r), jnp.int32(index)),
-                      *shapes)
+    def evaluate_here(client, server, run_key, round_index):
+        return evaluate(client, server, run_key, jnp.int32(round_index), jnp.int32(index))
+
+    return ClientRole(index, program, lambda: init(jnp.int32(index)), train, adopt, evaluate_here, *shapes)
 
 
 def make_server_role(config: Config) -> ServerRole:
