@@ -19,8 +19,8 @@ import numpy as np
 
 VARIANTS = ("ST+", "AM+", "Ours+")
 # what may differ between X and its variant: the method, the two modules and their settings, the seeds
-METHOD_FIELDS = {"method", "st", "am", "sparse", "aux", "seeds", "seed", "chunk_rounds", "qavg", "fedkl", "frd",
-                 "afedpg", "sccd"}
+METHOD_FIELDS = {"method", "st", "am", "sparse", "aux", "seeds", "seed", "chunk_rounds", "diagnose_returns", "qavg",
+                 "fedkl", "frd", "afedpg", "sccd"}
 RESAMPLES = 5000
 
 

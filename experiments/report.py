@@ -4,9 +4,10 @@ paired comparisons, curves and (optionally) IQMs.
 Writes `report.md` (one table per paper table, or one for runs outside the presets: mean ± std over seeds
 of the final return, the paper's value beside it; then each ST+X, AM+X and Ours+X against X, as
 `experiments/compare.py` computes it), `report.csv` (one line per run), `comparisons.csv` (one line per
-pair) and one learning-curve plot per table and task (`curves-<table>-<task>.png`: mean over seeds with a
-± std band). With `iqm`, the interquartile mean over seeds and its 95% bootstrap interval (rliable's point
-estimate; seeds resampled with replacement) are added to both files.
+pair), one learning-curve plot per table and task (`curves-<table>-<task>.png`: mean over seeds with a
+± std band) and one plot per round diagnostic that the runs recorded (`diag-<name>-<table>-<task>.png`,
+`experiments/report_figures.py`). With `iqm`, the interquartile mean over seeds and its 95% bootstrap
+interval (rliable's point estimate; seeds resampled with replacement) are added to both files.
 """
 from __future__ import annotations
 
@@ -19,7 +20,8 @@ import numpy as np
 
 from experiments.compare import Comparison, comparisons, markdown
 from experiments.presets import TITLES
-from experiments.run_folder import RunFolder, per_round_returns, safe_name, write_text
+from experiments.report_figures import figure_paths, write_figures
+from experiments.run_folder import RunFolder, write_text
 
 
 class ReportError(ValueError):
@@ -135,40 +137,8 @@ def _fmt(mean, std) -> str:
     return f"{mean:.2f} ± {std:.2f}"
 
 
-def _curves(runs: list[dict], table_key: str, out: Path) -> list[Path]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    paths = []
-    for column in dict.fromkeys(r["cell"]["column"] for r in runs):
-        fig, ax = plt.subplots(figsize=(7, 4.2))
-        for r in (r for r in runs if r["cell"]["column"] == column):
-            curve = np.stack(per_round_returns(r["rows"], r["seeds"]))  # (rounds, seeds)
-            x = np.arange(1, len(curve) + 1)
-            mean, std = curve.mean(1), curve.std(1)
-            ax.plot(x, mean, label=r["cell"]["row"], lw=1.4)
-            ax.fill_between(x, mean - std, mean + std, alpha=0.2)
-        ax.set_xlabel("communication round")
-        ax.set_ylabel("return of the global model")
-        ax.set_title(f"{column} ({table_key})")
-        ax.legend(fontsize=7)
-        ax.grid(alpha=0.3)
-        fig.tight_layout()
-        path = _curve_path(out, table_key, column)
-        fig.savefig(path, dpi=120)
-        plt.close(fig)
-        paths.append(path)
-    return paths
-
-
 def _table_key(table: int | None) -> str:
     return f"t{table}" if table else "runs"
-
-
-def _curve_path(out: Path, table_key: str, column: str) -> Path:
-    return out / safe_name(f"curves-{table_key}-{column}.png")  # a task name is one component, whatever it holds
 
 
 MANIFEST = ".fdrl-report"  # the names of the files that reports wrote in a folder: the only ones a report replaces
@@ -266,19 +236,20 @@ def write_report(folders, out: str | Path | None = None, with_iqm: bool = False,
                           "(a run is finished once its summary.json exists)")
     out = Path(out) if out else folders[0]
     md, path_csv, path_cmp = out / "report.md", out / "report.csv", out / "comparisons.csv"
-    curves = [_curve_path(out, _table_key(r["cell"]["table"]), r["cell"]["column"]) for r in runs] if plots else []
+    tables = list(dict.fromkeys(r["cell"]["table"] for r in runs))
+    members_of = {t: [r for r in runs if r["cell"]["table"] == t] for t in tables}
+    figures = [p for t in tables for p in figure_paths(members_of[t], _table_key(t), out)] if plots else []
     out.mkdir(parents=True, exist_ok=True)
-    _claim(out, [md, path_csv, path_cmp, *dict.fromkeys(curves)])
+    _claim(out, [md, path_csv, path_cmp, *figures])
     if with_iqm:
         for r in runs:
             seeds = r["summary"]["final_return_seeds"]
             r["iqm"] = (iqm(seeds), *iqm_interval(seeds))
     lines, written = [], []
-    for table in dict.fromkeys(r["cell"]["table"] for r in runs):
-        members = [r for r in runs if r["cell"]["table"] == table]
-        lines += _table_lines(table, members, with_iqm)
+    for table in tables:
+        lines += _table_lines(table, members_of[table], with_iqm)
         if plots:
-            written += _curves(members, _table_key(table), out)
+            written += write_figures(members_of[table], _table_key(table), out)
     rows, notes = comparisons(runs)
     lines += markdown(rows, notes)
     if unfinished:

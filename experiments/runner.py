@@ -35,6 +35,7 @@ from envs import make_env
 from fdrl_jax import sharding, sparse
 from fdrl_jax.communication import tree_bytes
 from fdrl_jax.config import Config, buffer_capacity, local_steps, validate
+from fdrl_jax.diagnostics import MAX_REDUCED
 from fdrl_jax.program import Program, make_program
 from experiments.checkpoint import Checkpoints, saved_rounds
 from experiments.device_memory import device_memory_limit, on_out_of_memory, over_device_limit, program_bytes
@@ -133,7 +134,9 @@ def _round_record(metrics: dict, run: int, i: int, seed: int, round_index: int) 
         n = per_client.get(name + "_n")
         if n is not None and n.sum() == 0:
             continue
-        row[name] = float(v.mean())
+        row[name] = float(v.max() if name in MAX_REDUCED else v.mean())
+    if "client_return" in per_client:
+        row["client_return_clients"] = [float(x) for x in per_client["client_return"]]
     return row
 
 

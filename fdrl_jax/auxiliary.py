@@ -4,16 +4,24 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import optax
 
+from fdrl_jax.diagnostics import tree_norm
 from fdrl_jax.replay import Batch
 from fdrl_jax.sparse import apply_masks
-from fdrl_jax.td3 import TD3, AgentState, adam_step, actor_loss, td_target
+from fdrl_jax.td3 import ADAM_B2, ADAM_EPS, TD3, AgentState, adam_step, actor_loss, td_target
 
 
-def aux_actor_step(td3: TD3, aux_variables: dict, actor_variables: dict, batch: Batch) -> dict:
-    """theta-bar_mu = theta_mu + alpha_aux * grad_theta_mu mean_D0 theta-hat(phi(s), s, a)  (Eq. 5).
+def aux_actor_step(td3: TD3, aux_variables: dict, actor_variables: dict, batch: Batch, scale=None) -> dict:
+    """theta-bar_mu = theta_mu + alpha_aux * scale * grad_theta_mu mean_D0 theta-hat(phi(s), s, a)  (Eq. 5).
 
-    Differentiable in `aux_variables` (this is what the meta-gradient flows through)."""
+    `scale`: params-shaped per-weight factors (`adam_scale`, for `--aux.step adam`), or None for the plain
+    gradient step. Differentiable in `aux_variables` (this is what the meta-gradient flows through)."""
+    return _aux_step(td3, aux_variables, actor_variables, batch, scale)[0]
+
+
+def _aux_step(td3: TD3, aux_variables: dict, actor_variables: dict, batch: Batch, scale=None) -> tuple[dict, jax.Array]:
+    """(`aux_actor_step`'s theta-bar, the step's L2 norm, from the masked step itself)."""
     masks = actor_variables["masks"]
 
     def aux_value(actor_params):
@@ -21,8 +29,22 @@ def aux_actor_step(td3: TD3, aux_variables: dict, actor_variables: dict, batch: 
         return jnp.mean(td3.aux.apply(aux_variables, phi, batch.obs, batch.action))
 
     grads = jax.grad(aux_value)(actor_variables["params"])
-    stepped = jax.tree.map(lambda p, g: p + td3.aux_step_size * g, actor_variables["params"], grads)
-    return apply_masks(stepped, masks)
+    if scale is not None:
+        grads = jax.tree.map(jnp.multiply, grads, scale)
+    step = apply_masks(jax.tree.map(lambda g: td3.aux_step_size * g, grads), masks)
+    return jax.tree.map(jnp.add, actor_variables["params"], step), tree_norm(step)
+
+
+def adam_scale(td3: TD3, actor_opt_state) -> dict | None:
+    """1 / (sqrt(nu-hat) + eps) of the actor's Adam state (its bias-corrected second moment), the factor
+    by which the actor's own optimizer scales a gradient, for `--aux.step adam`; None for the plain step.
+    A constant for the meta-gradient."""
+    if td3.aux_step != "adam":
+        return None
+    nu = optax.tree_utils.tree_get(actor_opt_state, "nu")
+    count = optax.tree_utils.tree_get(actor_opt_state, "count")
+    correction = 1.0 - ADAM_B2 ** jnp.maximum(count, 1).astype(jnp.float32)
+    return jax.lax.stop_gradient(jax.tree.map(lambda v: 1.0 / (jnp.sqrt(v / correction) + ADAM_EPS), nu))
 
 
 def aux_loss(
@@ -34,7 +56,8 @@ def aux_loss(
     L1 ("td") = mean_{D0aux} (y^ - theta-hat(phi(s^), s^, a^))^2, or 0 ("literal": Eq. 7 as printed
     does not depend on theta-hat). Returns (loss, (theta-bar_mu params, info))."""
     aux_variables = {"params": aux_params, "masks": agent.aux.masks}
-    actor_bar = aux_actor_step(td3, aux_variables, agent.actor.variables, batch)
+    scale = adam_scale(td3, agent.actor.opt_state)
+    actor_bar, step = _aux_step(td3, aux_variables, agent.actor.variables, batch, scale)
     j2 = actor_loss(td3, actor_bar, agent.actor.masks, agent.critic.variables, aux_batch.obs)
     l2 = jnp.tanh(j2 - j1)
     if td3.aux_l1 == "td":
@@ -43,7 +66,7 @@ def aux_loss(
         l1 = jnp.mean((y_aux - pred) ** 2)
     else:
         l1 = jnp.zeros(())
-    return l1 + l2, (actor_bar, {"aux_l1": l1, "aux_l2": l2, "aux_j1": j1, "aux_j2": j2})
+    return l1 + l2, (actor_bar, {"aux_l1": l1, "aux_l2": l2, "aux_j1": j1, "aux_j2": j2, "aux_step_norm": step})
 
 
 def update_aux(td3: TD3, agent: AgentState, batch: Batch, aux_batch: Batch, key: jax.Array) -> tuple[AgentState, dict]:

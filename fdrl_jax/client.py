@@ -16,6 +16,7 @@ from envs.dynamic import DynamicEnv, EpisodeState
 from fdrl_jax import sparse
 from fdrl_jax.auxiliary import update_aux
 from fdrl_jax.config import Config, buffer_capacity, local_steps
+from fdrl_jax.diagnostics import MAX_REDUCED, mask_changed
 from fdrl_jax.evaluation import evaluate
 from fdrl_jax.replay import Batch, ReplayBuffer, replay_add, replay_init, replay_sample
 from fdrl_jax.strategies.base import Strategy
@@ -35,8 +36,16 @@ class ClientState:
     episode_return: jax.Array  # running return of the current training episode
 
 
-# Per-step training metrics; each is averaged over the steps where its flag (same name + "_n") is 1.
-METRIC_NAMES = ("critic_loss", "q", "actor_loss", "aux_l1", "aux_l2", "aux_j1", "aux_j2", "episode_return")
+# Per-step training metrics; each is averaged over the steps where its flag (`_flag`: its name + "_n", or
+# the one it shares) is 1, or for those in `diagnostics.MAX_REDUCED`, their maximum over those steps.
+METRIC_NAMES = ("critic_loss", "q", "actor_loss", "aux_l1", "aux_l2", "aux_j1", "aux_j2", "episode_return",
+                "actor_step_norm", "aux_step_norm", "q_abs_max")
+# the diagnostics recorded on exactly the steps of another metric share its flag: fewer per-step buffers
+SHARED_FLAGS = {"actor_step_norm": "actor_loss", "aux_step_norm": "aux_l1", "q_abs_max": "q"}
+
+
+def _flag(name: str) -> str:
+    return SHARED_FLAGS.get(name, name) + "_n"
 
 
 class ClientFns(NamedTuple):
@@ -51,11 +60,7 @@ class ClientFns(NamedTuple):
 
 
 def _zeros_metrics() -> dict:
-    out = {}
-    for name in METRIC_NAMES:
-        out[name] = jnp.zeros(())
-        out[name + "_n"] = jnp.zeros(())
-    return out
+    return {name: jnp.zeros(()) for name in dict.fromkeys([*METRIC_NAMES, *map(_flag, METRIC_NAMES)])}
 
 
 def _record(metrics: dict, values: dict) -> dict:
@@ -63,8 +68,29 @@ def _record(metrics: dict, values: dict) -> dict:
     for name, v in values.items():
         if name in METRIC_NAMES:
             metrics[name] = jnp.asarray(v, jnp.float32)
-            metrics[name + "_n"] = jnp.ones(())
+            metrics[_flag(name)] = jnp.ones(())
     return metrics
+
+
+def _reduce_steps(per_step: dict) -> dict:
+    """Each metric over the steps that recorded it: the mean, or the maximum for `MAX_REDUCED`; with its
+    count of steps (name + "_n")."""
+    out = {}
+    for name in METRIC_NAMES:
+        flag = per_step[_flag(name)]
+        n = jnp.sum(flag)
+        if name in MAX_REDUCED:
+            out[name] = jnp.max(jnp.where(flag > 0, per_step[name], -jnp.inf), initial=0.0)
+        else:
+            out[name] = jnp.sum(per_step[name] * flag) / jnp.maximum(n, 1.0)
+        out[name + "_n"] = n
+    return out
+
+
+def _masks_changed(start: AgentState, end: AgentState) -> dict:
+    """`mask_changed/<network>` of each sparse network over one local phase."""
+    return {f"mask_changed/{n}": mask_changed(getattr(start, n).masks, getattr(end, n).masks)
+            for n in NETWORKS if getattr(end, n) is not None}
 
 
 def drop_grow_agent(agent: AgentState, key: jax.Array, fraction: jax.Array) -> AgentState:
@@ -103,15 +129,13 @@ def make_client_update(config: Config, env: DynamicEnv, strategy: Strategy) -> C
         """N_c local steps from global step t0 (a `lax.scan`, or `segments` with drop/grow); metrics
         averaged over the steps. `reset_axis`: see `DynamicEnv.step`."""
         if topology_on:
+            start = client.agent
             client, per_step = segments(client, t0, reset_axis)
+            changed = _masks_changed(start, client.agent)
         else:
             client, per_step = jax.lax.scan(lambda c, t: step(c, t, reset_axis), client, t0 + jnp.arange(n_local))
-        out = {}
-        for name in METRIC_NAMES:
-            n = jnp.sum(per_step[name + "_n"])
-            out[name] = jnp.sum(per_step[name] * per_step[name + "_n"]) / jnp.maximum(n, 1.0)
-            out[name + "_n"] = n
-        return client, out
+            changed = {}
+        return client, {**_reduce_steps(per_step), **changed}
 
     def evaluate_actor(actor: dict, centre: Any, key: jax.Array, like: EpisodeState) -> jax.Array:
         return evaluate(td3, env, actor, centre, key, config.env.eval_episodes, like)

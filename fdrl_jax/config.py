@@ -20,6 +20,7 @@ class ConfigError(ValueError):
 
 
 BUFFER_DTYPES = ("float32", "bfloat16", "float16")
+AUX_STEPS = ("raw", "adam")
 
 
 @dataclass(frozen=True)
@@ -61,11 +62,17 @@ class AuxConfig:
     """Auxiliary model (AM), paper Eq. 4-9, docs/design.md §2.2. Active only when the run's `am` switch is on."""
 
     lr: float = 3e-4
-    # alpha_aux of the differentiable actor step; None = AUX_STEP_FRACTION x the actor's lr. The step is plain
-    # gradient ascent on the aux model's value (return scale), not an Adam step, so it wants a smaller size
-    # than Adam's learning rate (docs/design.md §2.2; the ablation behind it is in RESULTS.md)
+    # alpha_aux of the differentiable actor step; None = AUX_STEP_FRACTION[step] x the actor's lr: a tenth for
+    # the raw step, a plain gradient of a value of the return's scale that the learning rate itself makes
+    # dominate the actor's update; the lr itself for the adam step (docs/design.md §2.2, RESULTS.md)
     step_size: float | None = None
     l1: str = "td"  # td (aux model's own TD loss) | literal (Eq. 7 as printed: zero gradient for the aux model)
+    # the auxiliary step: raw (alpha_aux times the raw gradient) | adam (the gradient scaled as the actor's
+    # Adam scales its own, by 1 / (sqrt(nu-hat) + eps) of the actor's second moment)
+    step: str = "raw"
+    # the auxiliary model: aggregate (uploaded, averaged and pruned with the global model, as the paper counts
+    # it in each client's communication) | local (never leaves its client); FRD shares no weights: local
+    share: str = "local"
 
 
 @dataclass(frozen=True)
@@ -149,6 +156,9 @@ class Config:
     seeds: int = 1  # runs batched as an outer vmapped axis
     seed: int = 0
     chunk_rounds: int = 10  # rounds per jitted call
+    # each round, also evaluate every client's own actor before upload and, under ST, the aggregate before
+    # its pruning (fdrl_jax.diagnostics): two more evaluations per client and round, on the same episodes
+    diagnose_returns: bool = False
     td3: TD3Config = field(default_factory=TD3Config)
     sparse: SparseConfig = field(default_factory=SparseConfig)
     aux: AuxConfig = field(default_factory=AuxConfig)
@@ -177,7 +187,7 @@ class Config:
 
 
 DISPLAY_NAMES = {"qavg": "QAvg", "frl": "FRL", "fedkl": "FedKL", "frd": "FRD", "afedpg": "AFedPG", "sccd": "SCCD"}
-AUX_STEP_FRACTION = 0.1
+AUX_STEP_FRACTION = {"raw": 0.1, "adam": 1.0}  # alpha_aux's default, times the actor's learning rate
 TD3_DEFAULTS = {"actor_lr": 3e-4, "critic_lr": 3e-4, "gamma": 0.99, "warmup_steps": 1000}
 METHOD_ALIASES = {"fedavg": "qavg", "qavg": "qavg", "frl": "frl", "fedkl": "fedkl", "frd": "frd", "afedpg": "afedpg",
                   "sccd": "sccd"}
@@ -252,8 +262,10 @@ def validate(config: Config) -> Config:
     _check_schedule(config)
     _check_td3(config.td3)
     _check_sparse(config.sparse)
+    _choice(config.aux.step, "aux.step", AUX_STEPS)
     if config.aux.step_size is None:
-        config = config.replace(aux=dataclasses.replace(config.aux, step_size=AUX_STEP_FRACTION * config.td3.actor_lr))
+        fraction = AUX_STEP_FRACTION[config.aux.step]
+        config = config.replace(aux=dataclasses.replace(config.aux, step_size=fraction * config.td3.actor_lr))
     _check_aux(config.aux)
     _check_env(config.env, config.task)
     if config.sccd.td_weight is None:
@@ -312,6 +324,7 @@ def _check_aux(a: AuxConfig) -> None:
     _check(a.lr > 0, "aux.lr", f"got {a.lr}; must be > 0")
     _check(a.step_size >= 0, "aux.step_size", f"got {a.step_size}; must be >= 0")
     _choice(a.l1, "aux.l1", ("td", "literal"))
+    _choice(a.share, "aux.share", ("aggregate", "local"))
 
 
 def _check_env(e: EnvConfig, task: str) -> None:

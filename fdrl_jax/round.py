@@ -20,11 +20,12 @@ import jax.numpy as jnp
 from flax import struct
 
 from envs.dynamic import DynamicEnv
+from fdrl_jax import diagnostics
 from fdrl_jax.client import ClientFns, ClientState, make_client_update
 from fdrl_jax.communication import payload_bytes
 from fdrl_jax.config import Config, local_steps
 from fdrl_jax.sharding import CLIENTS
-from fdrl_jax.strategies.base import Strategy
+from fdrl_jax.strategies.base import Strategy, is_network
 
 
 @struct.dataclass
@@ -105,7 +106,7 @@ def _make_federation(config: Config, env: DynamicEnv, strategy: Strategy) -> _Fe
         clients = jax.vmap(strategy.init_clients)(clients)
         return FedState(clients, jax.vmap(strategy.init_server)(clients), k_run)
 
-    exchange = _make_exchange(strategy, k)
+    exchange = _make_exchange(strategy, k, config.diagnose_returns)
 
     def make_round(lead: int, shared_reset: bool):
         """The round over `lead` leading axes: 1 = one run's clients, 2 = runs x clients. `shared_reset`:
@@ -115,12 +116,21 @@ def _make_federation(config: Config, env: DynamicEnv, strategy: Strategy) -> _Fe
         per_run = (lambda f: f) if lead == 1 else jax.vmap
         local = _flat_local_phase(client, lead) if shared_reset else _vmap_flat(client.local_phase, (0, None), lead)
 
+        evaluate = _vmap_flat(client.evaluate, (0, 0, 0, 0), lead)
+
         def round_fn(state: FedState, round_index: jax.Array) -> tuple[FedState, dict]:
             t0 = round_index * n_local
             clients, train = local(state.clients, t0)
-            clients, server, actors, comm = per_run(exchange)(clients, state.server)
+            # the global model and the diagnostic ones play the same episodes (same keys), for paired returns
             eval_keys = per_run(lambda key: jax.random.split(jax.random.fold_in(key, round_index), k))(state.key)
-            returns = _vmap_flat(client.evaluate, (0, 0, 0, 0), lead)(actors, clients.centre, eval_keys, clients.eval_env)
+            if config.diagnose_returns:
+                own = evaluate(clients.agent.actor.variables, clients.centre, eval_keys, clients.eval_env)
+                train = {**train, "client_return": own}
+            clients, server, actors, comm = per_run(exchange)(clients, state.server)
+            unpruned = comm.pop(UNPRUNED_ACTORS, None)
+            returns = evaluate(actors, clients.centre, eval_keys, clients.eval_env)
+            if unpruned is not None:
+                comm["eval_return_unpruned"] = evaluate(unpruned, clients.centre, eval_keys, clients.eval_env)
             metrics = {"eval_return": returns, **train, **comm}  # (K,) each, after any runs axis
             return FedState(clients, server, state.key), metrics
 
@@ -129,10 +139,19 @@ def _make_federation(config: Config, env: DynamicEnv, strategy: Strategy) -> _Fe
     return _Federation(client, init, make_round(1, shared_reset=False), make_round(2, shared_reset=True), runs_init)
 
 
+def aggregate_and_prune(strategy: Strategy, server: Any, payloads: dict, weights: jax.Array
+                        ) -> tuple[Any, dict, dict]:
+    """Aggregation of the stacked uploads, then ST's top-k pruning where the strategy has it; returns
+    (server, global payload, the aggregate before pruning)."""
+    server, aggregate = strategy.aggregate(server, payloads, weights)
+    pruned = aggregate if strategy.prune is None else strategy.prune(aggregate, payloads)
+    return server, pruned, aggregate
+
+
 def server_step(strategy: Strategy, server: Any, payloads: dict, weights: jax.Array) -> tuple[Any, dict]:
-    """The server's part of a round: aggregation of the stacked uploads (+ ST's top-k pruning, inside
-    the ST strategy's `aggregate`) and the strategy's commit; returns (server, global payload)."""
-    server, global_payload = strategy.aggregate(server, payloads, weights)
+    """The server's part of a round: `aggregate_and_prune` and the strategy's commit; returns (server,
+    global payload)."""
+    server, global_payload, _ = aggregate_and_prune(strategy, server, payloads, weights)
     return strategy.commit(server, global_payload, payloads)
 
 
@@ -150,24 +169,50 @@ def client_download(strategy: Strategy, client: ClientState, global_payload: dic
     return client
 
 
-def _make_exchange(strategy: Strategy, k: int) -> Callable:
+UNPRUNED_ACTORS = "unpruned actors"  # the exchange's actors to evaluate before pruning, taken out by the round
+
+
+def _make_exchange(strategy: Strategy, k: int, diagnose_returns: bool = False) -> Callable:
     def exchange(clients: ClientState, server):
-        """One run's upload, aggregation (+ ST's pruning), broadcast and download; the actors to evaluate."""
+        """One run's upload, aggregation (+ ST's pruning), broadcast and download; the actors to evaluate,
+        and the metrics (communication, and ST's diagnostics)."""
         payloads = jax.vmap(strategy.upload, in_axes=(0, None))(clients, server)
-        server, global_payload = server_step(strategy, server, payloads, strategy.weights(clients))
+        server_mid, pruned, aggregate = aggregate_and_prune(strategy, server, payloads, strategy.weights(clients))
+        server, global_payload = strategy.commit(server_mid, pruned, payloads)
         for step in download_steps(strategy):  # one vmap each: one vmap of both fuses otherwise, an ulp apart
             clients = jax.vmap(step, in_axes=(0, None, None))(clients, global_payload, server)
-        up_dense, up_sparse = jax.vmap(payload_bytes)(payloads)
-        down_dense, down_sparse = payload_bytes(global_payload)
-        comm = {
-            "upload_bytes_dense": up_dense,
-            "upload_bytes_sparse": up_sparse,
-            "download_bytes_dense": jnp.broadcast_to(down_dense, (k,)),
-            "download_bytes_sparse": jnp.broadcast_to(down_sparse, (k,)),
-        }
-        return clients, server, strategy.eval_actor(server, clients), comm
+        metrics = _communication(payloads, global_payload, k)
+        pruned_networks = [n for n, e in payloads.items() if is_network(e)] if strategy.prune is not None else []
+        if pruned_networks:
+            metrics.update(_pruning_diagnostics(payloads, aggregate, pruned, pruned_networks, k))
+            if diagnose_returns:  # the same strategy's server, had it committed the aggregate unpruned
+                unpruned_server, _ = strategy.commit(server_mid, aggregate, payloads)
+                metrics[UNPRUNED_ACTORS] = strategy.eval_actor(unpruned_server, clients)
+        return clients, server, strategy.eval_actor(server, clients), metrics
 
     return exchange
+
+
+def _communication(payloads: dict, global_payload: dict, k: int) -> dict:
+    up_dense, up_sparse = jax.vmap(payload_bytes)(payloads)
+    down_dense, down_sparse = payload_bytes(global_payload)
+    return {
+        "upload_bytes_dense": up_dense,
+        "upload_bytes_sparse": up_sparse,
+        "download_bytes_dense": jnp.broadcast_to(down_dense, (k,)),
+        "download_bytes_sparse": jnp.broadcast_to(down_sparse, (k,)),
+    }
+
+
+def _pruning_diagnostics(payloads: dict, aggregate: dict, pruned: dict, names: list[str], k: int) -> dict:
+    """ST's server-side diagnostics of each uploaded network (`fdrl_jax.diagnostics`), (K,) each."""
+    out = {}
+    for n in names:
+        out[f"mask_overlap_clients/{n}"], out[f"mask_overlap_global/{n}"] = diagnostics.mask_overlaps(
+            payloads[n]["masks"], pruned[n]["masks"])
+        mass = diagnostics.pruned_mass(aggregate[n]["params"], pruned[n]["params"], pruned[n]["masks"])
+        out[f"prune_mass/{n}"] = jnp.broadcast_to(mass, (k,))
+    return out
 
 
 def _make_chunk(round_fn, chunk_rounds: int, total_rounds: int, runs_round=None):

@@ -12,6 +12,7 @@ import optax
 from flax import struct
 
 from fdrl_jax.config import Config
+from fdrl_jax.diagnostics import tree_norm
 from fdrl_jax.networks import Actor, AuxModel, DoubleCritic, DoubleSplitCritic, QNetwork, SplitQNetwork, init_sparse
 from fdrl_jax.replay import Batch
 from fdrl_jax.sparse import apply_masks, er_xi, reset_moments
@@ -49,6 +50,7 @@ class AgentState:
     aux: SparseNet | None  # the auxiliary model when AM is on
 
 
+ADAM_B2, ADAM_EPS = 0.999, 1e-8  # optax's defaults, named: AM's adam step reads the actor's second moment
 NETWORKS = ("actor", "critic", "aux")  # the agent's trained networks; its targets follow actor and critic
 
 
@@ -81,6 +83,7 @@ class TD3(NamedTuple):
     noise_clip: float
     aux_step_size: float
     aux_l1: str
+    aux_step: str
 
 
 def make_td3(config: Config, obs_dim: int, act_dim: int, max_action: float) -> TD3:
@@ -94,9 +97,9 @@ def make_td3(config: Config, obs_dim: int, act_dim: int, max_action: float) -> T
         critic=(DoubleSplitCritic if split else DoubleCritic)(t.hidden, xi),
         q1=(SplitQNetwork if split else QNetwork)(t.hidden, xi),
         aux=AuxModel(t.hidden, xi) if config.am else None,
-        actor_opt=optax.adam(t.actor_lr),
-        critic_opt=optax.adam(t.critic_lr),
-        aux_opt=optax.adam(config.aux.lr) if config.am else None,
+        actor_opt=optax.adam(t.actor_lr, b2=ADAM_B2, eps=ADAM_EPS),
+        critic_opt=optax.adam(t.critic_lr, b2=ADAM_B2, eps=ADAM_EPS),
+        aux_opt=optax.adam(config.aux.lr, b2=ADAM_B2, eps=ADAM_EPS) if config.am else None,
         obs_dim=obs_dim,
         act_dim=act_dim,
         max_action=max_action,
@@ -106,6 +109,7 @@ def make_td3(config: Config, obs_dim: int, act_dim: int, max_action: float) -> T
         noise_clip=t.noise_clip,
         aux_step_size=config.aux.step_size,  # resolved by validate
         aux_l1=config.aux.l1,
+        aux_step=config.aux.step,
     )
 
 
@@ -170,9 +174,15 @@ def actor_loss(td3: TD3, params: Tree, masks: Tree, critic_variables: dict, obs:
 
 
 def adam_step(opt: optax.GradientTransformation, net: SparseNet, grads: Tree) -> SparseNet:
+    return adam_step_and_norm(opt, net, grads)[0]
+
+
+def adam_step_and_norm(opt: optax.GradientTransformation, net: SparseNet, grads: Tree) -> tuple[SparseNet, jax.Array]:
+    """The Adam step and its L2 norm, from the masked update itself (params are 0 outside the masks):
+    a norm of new minus old params would keep the old ones alive, a copy of them every step."""
     updates, opt_state = opt.update(grads, net.opt_state, net.params)
     params = apply_masks(optax.apply_updates(net.params, updates), net.masks)
-    return SparseNet({"params": params, "masks": net.masks}, opt_state)
+    return SparseNet({"params": params, "masks": net.masks}, opt_state), tree_norm(apply_masks(updates, net.masks))
 
 
 def update_critic(td3: TD3, agent: AgentState, batch: Batch, key: jax.Array) -> tuple[AgentState, dict]:
@@ -181,7 +191,7 @@ def update_critic(td3: TD3, agent: AgentState, batch: Batch, key: jax.Array) -> 
         agent.critic.params
     )
     critic = adam_step(td3.critic_opt, agent.critic, grads)
-    return agent.replace(critic=critic), {"critic_loss": loss, "q": jnp.mean(q)}
+    return agent.replace(critic=critic), {"critic_loss": loss, "q": jnp.mean(q), "q_abs_max": jnp.max(jnp.abs(q))}
 
 
 ExtraLoss = Callable[[Tree], tuple[jax.Array, dict]]
@@ -200,8 +210,8 @@ def update_actor(
         return loss + extra, info
 
     (loss, info), grads = jax.value_and_grad(loss_fn, has_aux=True)(agent.actor.params)
-    actor = adam_step(td3.actor_opt, agent.actor, grads)
-    return agent.replace(actor=actor), {"actor_loss": loss, **info}
+    actor, step = adam_step_and_norm(td3.actor_opt, agent.actor, grads)
+    return agent.replace(actor=actor), {"actor_loss": loss, "actor_step_norm": step, **info}
 
 
 def soft_update(online: Tree, target: Tree, masks: Tree, tau: float) -> Tree:

@@ -11,7 +11,7 @@ import numpy as np
 
 import envs
 from fdrl_jax.config import Config, SparseConfig, TD3Config, validate
-from fdrl_jax.round import _make_federation
+from fdrl_jax.round import _make_chunk, _make_federation
 from fdrl_jax.strategies import make_strategy
 
 
@@ -109,3 +109,25 @@ def copied_bytes(computation: str, dtype: str) -> int:
     size = 1 if dtype == "pred" else int(re.search(r"\d+", dtype).group()) // 8
     return sum(size * math.prod(int(d) for d in dims.split(",") if d)
                for dims in re.findall(rf"= {dtype}\[([\d,]*)\]\S* copy\(", computation))
+
+
+def run_rounds(config, rounds_per_chunk=2, seeds=1, flat=False):
+    """(final state, metrics (runs, rounds, clients) as NumPy, trace counts) of `config` in chunks, the
+    chunk jitted once (its traces counted)."""
+    env = make_env(config)
+    fed = _make_federation(config, env, make_strategy(config, env))
+    traces = {"chunk": 0}
+    chunk_fn = _make_chunk(fed.round, rounds_per_chunk, config.rounds, fed.runs_round if flat else None)
+
+    def counted(state, start):
+        traces["chunk"] += 1
+        return chunk_fn(state, start)
+
+    chunk = jax.jit(counted, donate_argnums=0)
+    state = jax.jit(jax.vmap(fed.init))(jax.random.split(jax.random.key(config.seed), seeds))
+    metrics = []
+    for start in range(0, config.rounds, rounds_per_chunk):
+        state, m = chunk(state, start)
+        metrics.append(jax.tree.map(np.asarray, m))
+    metrics = jax.tree.map(lambda *xs: np.concatenate(xs, axis=1)[:, : config.rounds], *metrics)
+    return state, metrics, traces

@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 from jax.flatten_util import ravel_pytree
 
-from fdrl_jax.auxiliary import aux_actor_step, aux_loss, update_aux
+from fdrl_jax.auxiliary import adam_scale, aux_actor_step, aux_loss, update_aux
 from fdrl_jax.config import AuxConfig, TD3Config
 from fdrl_jax.replay import Batch
-from fdrl_jax.td3 import actor_loss, init_agent, make_td3, td_target
+from fdrl_jax.td3 import actor_loss, init_agent, make_td3, td_target, update_actor
 from tests.helpers import compiled_local_phase, copied_bytes, hlo_computations, small_config
 
 
@@ -75,15 +75,16 @@ def test_aux_update_actor_keeps_theta_bar_and_aux_model_moves():
         np.testing.assert_array_equal(t_new, t_old)
 
 
+def aux_value(td3, agent, actor_params, batch):
+    """mean theta-hat(phi(s), s, a): what the auxiliary step ascends (Eq. 5)."""
+    _, phi = td3.actor.apply({"params": actor_params, "masks": agent.actor.masks}, batch.obs)
+    return jnp.mean(td3.aux.apply(agent.aux.variables, phi, batch.obs, batch.action))
+
+
 def test_aux_actor_step_is_gradient_ascent_on_the_aux_output():
     td3, agent, batch, _ = _setup(step_size=1e-3)
-
-    def aux_value(actor_params):
-        _, phi = td3.actor.apply({"params": actor_params, "masks": agent.actor.masks}, batch.obs)
-        return jnp.mean(td3.aux.apply(agent.aux.variables, phi, batch.obs, batch.action))
-
     stepped = aux_actor_step(td3, agent.aux.variables, agent.actor.variables, batch)
-    assert float(aux_value(stepped)) > float(aux_value(agent.actor.params))
+    assert float(aux_value(td3, agent, stepped, batch)) > float(aux_value(td3, agent, agent.actor.params, batch))
     # the head is not part of phi: it gets no auxiliary gradient
     head = ("SparseMLP_0", "SparseDense_2")
     np.testing.assert_array_equal(stepped[head[0]][head[1]]["kernel"], agent.actor.params[head[0]][head[1]]["kernel"])
@@ -107,3 +108,22 @@ def test_compiled_local_phase_updates_the_target_networks_in_place():
     # without the dependency: 2.07x the targets' bytes; with it, 0.07x (small copies of biases and keys)
     comps, fused = hlo_computations(text)
     assert sum(copied_bytes(c, "f32") for n, c in comps.items() if n not in fused) < 0.25 * targets
+
+
+def test_the_adam_step_scales_the_gradient_as_the_actors_adam_does():
+    # after one regular actor step, --aux.step adam divides the auxiliary gradient by sqrt(nu-hat) + eps
+    config = small_config(td3=TD3Config(hidden=6, batch_size=5, warmup_steps=5), aux=AuxConfig(step="adam"))
+    td3 = make_td3(config, 3, 1, 2.0)
+    assert config.aux.step_size == config.td3.actor_lr  # alpha is the learning rate
+    agent = init_agent(td3, jax.random.key(0), jax.random.key(1))
+    batch = _batch(jax.random.key(2), 5)
+    agent, _ = update_actor(td3, agent, batch)
+    scale = adam_scale(td3, agent.actor.opt_state)
+    grads = jax.grad(lambda p: aux_value(td3, agent, p, batch))(agent.actor.params)
+    nu = agent.actor.opt_state[0].nu  # one step: nu = (1 - b2) g^2, and nu-hat = g^2
+    for s, n in zip(jax.tree.leaves(scale), jax.tree.leaves(nu)):
+        np.testing.assert_allclose(s, 1.0 / (np.sqrt(np.asarray(n) / (1 - 0.999)) + 1e-8), rtol=1e-5)
+    stepped = aux_actor_step(td3, agent.aux.variables, agent.actor.variables, batch, scale)
+    for new, old, g, s in zip(*map(jax.tree.leaves, (stepped, agent.actor.params, grads, scale))):
+        np.testing.assert_allclose(new, old + td3.aux_step_size * g * s, rtol=1e-5, atol=1e-7)
+    assert adam_scale(make_td3(small_config(), 3, 1, 2.0), agent.actor.opt_state) is None  # raw: no scale

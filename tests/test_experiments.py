@@ -249,6 +249,14 @@ def test_grid_batches_noise_levels_skips_finished_cells_and_reports(tmp_path, ca
     assert "| QAvg (env.obs_noise=1.0) |" in report and "| ST+QAvg (env.obs_noise=0.0) |" in report
     assert len((out / "report.csv").read_text().splitlines()) == 5
     assert (out / "curves-runs-pendulum.png").stat().st_size > 10_000
+    # one figure per diagnostic the runs recorded: ST's only where ST ran, the learner's for both
+    st_row = json.loads((out / cells[2].name / "metrics.jsonl").read_text().splitlines()[-1])
+    plain_row = json.loads((out / cells[0].name / "metrics.jsonl").read_text().splitlines()[-1])
+    assert "mask_overlap_global/actor" in st_row and "mask_overlap_global/actor" not in plain_row
+    assert plain_row["q_abs_max"] >= abs(plain_row["q"]) and plain_row["actor_step_norm"] > 0
+    for name in ("q_abs_max", "actor_step_norm", "mask_overlap_global-actor", "prune_mass-critic"):
+        assert (out / f"diag-{name}-runs-pendulum.png").stat().st_size > 10_000, name
+    assert not (out / "diag-aux_step_norm-runs-pendulum.png").exists()  # no AM run
     before = (out / cells[0].name / "summary.json").read_text()
     capsys.readouterr()
     assert main(["grid", str(grid), "--out", str(out), "--no-progress"]) == 0

@@ -12,9 +12,10 @@ from fdrl_jax import sparse
 from fdrl_jax.communication import payload_bytes
 from fdrl_jax.flower.codec import decode, encode, wire_bytes
 from fdrl_jax.config import SparseConfig, TD3Config
-from fdrl_jax.round import _make_chunk, _make_federation
+from fdrl_jax.round import _make_federation
 from fdrl_jax.strategies import average_network, make_strategy
-from tests.helpers import compiled_local_phase, copied_bytes, hlo_computations, key_data, make_env, small_config
+from tests.helpers import (compiled_local_phase, copied_bytes, hlo_computations, key_data, make_env, run_rounds,
+                           small_config)
 
 
 def test_fedavg_of_hand_made_client_pytrees():
@@ -57,33 +58,13 @@ def test_payload_bytes_dense_and_sparse_by_hand():
     np.testing.assert_array_equal(back["net"]["params"]["l"]["kernel"], payload["net"]["params"]["l"]["kernel"])
 
 
-def _run(config, rounds_per_chunk=2, seeds=1, flat=False):
-    env = make_env(config)
-    fed = _make_federation(config, env, make_strategy(config, env))
-    traces = {"chunk": 0}
-    chunk_fn = _make_chunk(fed.round, rounds_per_chunk, config.rounds, fed.runs_round if flat else None)
-
-    def counted(state, start):
-        traces["chunk"] += 1
-        return chunk_fn(state, start)
-
-    chunk = jax.jit(counted, donate_argnums=0)
-    state = jax.jit(jax.vmap(fed.init))(jax.random.split(jax.random.key(config.seed), seeds))
-    metrics = []
-    for start in range(0, config.rounds, rounds_per_chunk):
-        state, m = chunk(state, start)
-        metrics.append(jax.tree.map(np.asarray, m))
-    metrics = jax.tree.map(lambda *xs: np.concatenate(xs, axis=1)[:, : config.rounds], *metrics)
-    return state, metrics, traces
-
-
 @pytest.fixture(scope="module")
 def st_runs():
     """Ours+QAvg with drop/grow every 3 updates, 2 runs x 3 clients, 5 rounds in chunks of 2 (the last one
     partial), the round vmapped over runs: (config, final state, metrics, traces), read by several tests."""
     config = small_config(rounds=5, local_steps=10, seeds=2,
                           sparse=SparseConfig(sparsity=0.5, topology_interval=3, drop_fraction=0.3))
-    return (config, *_run(config, 2, seeds=2))
+    return (config, *run_rounds(config, 2, seeds=2))
 
 
 def test_round_compiles_once_over_chunks_and_st_budgets_stay_exact(st_runs):
@@ -120,7 +101,7 @@ def test_round_compiles_once_over_chunks_and_st_budgets_stay_exact(st_runs):
 
 def test_dense_baseline_has_full_masks_and_no_aux():
     config = small_config(method="qavg", st=False, am=False, rounds=2)
-    state, metrics, _ = _run(config)
+    state, metrics, _ = run_rounds(config)
     assert state.clients.agent.aux is None
     for m in jax.tree.leaves(state.clients.agent.actor.masks):
         assert bool(np.all(m))
@@ -130,14 +111,14 @@ def test_dense_baseline_has_full_masks_and_no_aux():
 
 def test_seeds_batched_equal_separate_runs(st_runs):
     config, _, batched, _ = st_runs
-    _, single, _ = _run(config, 2, seeds=1)
+    _, single, _ = run_rounds(config, 2, seeds=1)
     np.testing.assert_allclose(batched["eval_return"][0], single["eval_return"][0], rtol=2e-4, atol=1e-3)
 
 
 def test_runs_round_on_one_flat_axis_equals_the_round_vmapped_over_runs(st_runs):
     # ST with drop/grow and AM, 2 runs x 3 clients, 5 rounds in chunks of 2 (the last one partial)
     config, nested_state, nested, _ = st_runs
-    flat_state, flat, traces = _run(config, 2, seeds=2, flat=True)
+    flat_state, flat, traces = run_rounds(config, 2, seeds=2, flat=True)
     assert traces["chunk"] == 1 and set(flat) == set(nested)
     for name in nested:
         assert flat[name].shape == nested[name].shape == (2, 5, 3), name
@@ -165,7 +146,7 @@ def test_end_to_end_learning_improves_return():
         task="pendulum", clients=3, rounds=30, local_steps=100, seed=1,
         td3=TD3Config(hidden=64, batch_size=64, warmup_steps=300),
     )
-    _, metrics, _ = _run(config, rounds_per_chunk=10)
+    _, metrics, _ = run_rounds(config, rounds_per_chunk=10)
     curve = metrics["eval_return"][0].mean(-1)
     early, late = curve[:5].mean(), curve[-5:].mean()
     assert late > early + 300, (early, late)

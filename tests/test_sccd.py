@@ -10,7 +10,7 @@ from fdrl_jax import sparse
 from fdrl_jax.communication import payload_bytes
 from fdrl_jax.config import SparseConfig, TD3Config
 from fdrl_jax.networks import Features, SparseMLP
-from fdrl_jax.round import _make_federation
+from fdrl_jax.round import _make_federation, aggregate_and_prune
 from fdrl_jax.strategies import make_strategy
 from fdrl_jax.strategies.sccd import head_variables, make_sccd, pseudo_features
 from fdrl_jax.td3 import make_td3_for
@@ -68,7 +68,8 @@ def test_split_critic_is_the_feature_block_then_the_head(sccd_round):
 def test_server_distillation_lowers_its_loss_within_the_pruned_masks(sccd_round):
     config, _, strategy, state = sccd_round
     payloads = jax.jit(jax.vmap(strategy.upload, in_axes=(0, None)))(state.clients, state.server)
-    server, averaged = jax.jit(strategy.aggregate)(state.server, payloads, strategy.weights(state.clients))
+    server, averaged, _ = jax.jit(lambda *a: aggregate_and_prune(strategy, *a))(state.server, payloads,
+                                                                               strategy.weights(state.clients))
     np.testing.assert_allclose(averaged["actor"]["params"]["SparseMLP_0"]["SparseDense_1"]["bias"],
                                payloads["actor"]["params"]["SparseMLP_0"]["SparseDense_1"]["bias"].mean(0), rtol=1e-6)
     server, out = jax.jit(strategy.commit)(server, averaged, payloads)

@@ -7,13 +7,13 @@ import numpy as np
 import pytest
 
 from fdrl_jax import sparse
-from fdrl_jax.config import SparseConfig, TD3Config
+from fdrl_jax.config import AuxConfig, SparseConfig, TD3Config
 from fdrl_jax.round import _make_chunk, _make_federation
 from fdrl_jax.strategies import make_afedpg, make_fedkl, make_frd, make_frl, make_strategy
 from fdrl_jax.strategies.afedpg import alpha_at, server_steps
 from fdrl_jax.strategies.fedkl import adapt, kl
 from fdrl_jax.td3 import make_td3_for
-from tests.helpers import make_env, small_config
+from tests.helpers import index, make_env, small_config
 
 
 def _net(kernel, bias):
@@ -189,3 +189,23 @@ def test_qavg_keeps_or_empties_the_replay_buffers_after_a_round(reset):
     fed = _make_federation(config, env, strategy)
     state, _ = jax.jit(fed.round)(jax.jit(fed.init)(jax.random.key(0)), 0)
     np.testing.assert_array_equal(state.clients.buffer.size, 0 if reset else 6)
+
+
+@pytest.mark.parametrize("method", ["Ours+QAvg", "Ours+FRD"])
+def test_a_shared_auxiliary_model_is_the_global_ones_after_each_round_where_weights_are_shared(method):
+    config = small_config(method=method, rounds=2, local_steps=8, td3=TD3Config(hidden=8, batch_size=4, warmup_steps=4),
+                          aux=AuxConfig(share="aggregate"))
+    env = make_env(config)
+    strategy = make_strategy(config, env)
+    fed = _make_federation(config, env, strategy)
+    state = jax.jit(fed.init)(jax.random.key(0))
+    budgets = sparse.layer_counts(state.clients.agent.aux.masks)
+    state, _ = jax.jit(fed.round)(state, 0)
+    aux = state.clients.agent.aux.variables
+    same = [bool(np.all(np.asarray(x) == np.asarray(x)[:1])) for x in jax.tree.leaves(aux)]
+    if method == "Ours+FRD":  # FRD shares no weights: each client's auxiliary model stays its own
+        assert not all(same) and "aux" not in jax.eval_shape(strategy.upload, index(state.clients, 0), state.server)
+        return
+    assert all(same)  # every client adopted the aggregate, pruned back to the layer budgets
+    jax.tree.map(np.testing.assert_array_equal, sparse.layer_counts(aux["masks"]), budgets)
+    assert strategy.doc["aux_model"].startswith("aggregated")

@@ -28,6 +28,8 @@ class Strategy(NamedTuple):
     after_actor(fed, td3, agent, batch) -> fed: per-client state update after each actor step, or None.
     upload(client, server) -> payload of one client (the server state as last broadcast, e.g. FRD's public states).
     aggregate(server, payloads (K, ...), weights (K,)) -> (server, global payload).
+    prune(global payload, payloads) -> global payload: ST's top-k pruning of the aggregate back to the clients'
+        budgets, between aggregate and commit (`round.aggregate_and_prune`), or None.
     commit(server, global payload, payloads) -> (server, global payload): the server's last step, after ST's
         pruning: records the global model (SCCD also distils its head there, within the pruned masks).
     download(client, global payload, server) -> client: adopt what was sent (ST re-syncs masks after it).
@@ -46,6 +48,7 @@ class Strategy(NamedTuple):
     weights: Callable[[Any], jax.Array]
     commit: Callable[[Any, dict, dict], tuple[Any, dict]] = lambda server, global_payload, payloads: (
         server, global_payload)
+    prune: Callable[[dict, dict], dict] | None = None
     after_download: Callable | None = None
     init_client: Callable[[Any], Any] = lambda agent: None
     init_clients: Callable[[Any], Any] = lambda clients: clients

@@ -25,11 +25,9 @@ def prune_payload(payload: dict, budget_source: dict, mode: str) -> dict:
 
 
 def with_sparse_training(strategy: Strategy, prune_mode: str = "layer") -> Strategy:
-    def aggregate(server, payloads, weights):
-        server, global_payload = strategy.aggregate(server, payloads, weights)
+    def prune(global_payload, payloads):
         budgets = {n: budgets_from(e["masks"]) for n, e in payloads.items() if is_network(e)}
-        global_payload = prune_payload(global_payload, budgets, prune_mode)
-        return server, global_payload
+        return prune_payload(global_payload, budgets, prune_mode)
 
     def download(client, global_payload, server):
         before = client.agent
@@ -38,7 +36,7 @@ def with_sparse_training(strategy: Strategy, prune_mode: str = "layer") -> Strat
 
     return strategy._replace(
         name=f"st+{strategy.name}",
-        aggregate=aggregate,
+        prune=prune,
         download=download,
         doc={**strategy.doc, "st_prune": prune_mode},
     )

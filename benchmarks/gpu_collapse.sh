@@ -1,0 +1,90 @@
+#!/usr/bin/env bash
+# Ours+X against X on the MuJoCo tasks (RESULTS.md, "ST and AM on halfcheetah and hopper"), from the
+# repository root on a GPU machine:
+#   bash benchmarks/gpu_collapse.sh PART LIMIT [TASK]
+# PART:
+#   diagnose  one piece changed at a time: QAvg, ST+QAvg, AM+QAvg, Ours+QAvg, and Ours+QAvg without
+#             drop/grow, with the mean over holders, with a tenth of AM's step size, with the literal L1
+#             and with the auxiliary model aggregated; 5 clients x 2 seeds, DROUNDS rounds; every
+#             diagnostic on (nine processes: a part for several calls)
+#   verdict   TASK: QAvg, ST+QAvg, AM+QAvg, Ours+QAvg on the paper's setting (5 clients x 5 seeds,
+#             psi = 0, 10,000 local steps a round, ROUNDS rounds), then `fdrl report` with the verdicts
+#   bench     Ours+QAvg's client-updates/s against the code of BASE (a folder holding another checkout's
+#             fdrl_jax, envs and experiments, e.g. `git archive REV fdrl_jax envs experiments | tar -x -C
+#             .base`), alternated three times, at K = 5 and 5 x 5 seeds
+# All runs of a part go side by side on the card, each under `timeout LIMIT` (its SIGTERM lets a run
+# finish its round and checkpoint), and resume from runs/collapse/ where an earlier call left them, so a
+# part is run again until its runs finish. What the report needs is packed into $OUT/collapse-PART.tgz.
+# SMALL=1 shrinks every size, to check the script on a CPU.
+set -uo pipefail
+part=${1:?part: diagnose, verdict TASK or bench}
+limit=${2:?LIMIT: seconds for each run of this call}
+task=${3:-halfcheetah}
+out=${OUT:-collapse-out}  # gets one file: the tarball
+root=runs/collapse
+logs=$root/logs-$part-$task
+mkdir -p "$out" "$logs"
+fdrl=${FDRL:-fdrl}
+export PYTHONUNBUFFERED=1
+nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null || true
+if [[ -n ${SMALL:-} ]]; then
+  sizes=(--td3.hidden 16 --td3.batch-size 8 --td3.warmup-steps 100) bench_sizes=(--hidden 16 --batch-size 8)
+  steps=200 seeds=2 vseeds=2 rounds=${ROUNDS:-3} drounds=3 bench_steps=5
+else
+  sizes=() bench_sizes=() steps=10000 seeds=2 vseeds=5 rounds=${ROUNDS:-20} drounds=${DROUNDS:-14} bench_steps=200
+fi
+
+one() {  # one NAME SEEDS ROUNDS ARGS...: a run of $task on MuJoCo C, resumed where it stopped
+  local name=$1 n=$2 r=$3 resume=()
+  shift 3
+  [[ -d $root/$part-$task/$name ]] && resume=(--resume)
+  timeout -k 180 "$limit" $fdrl run --task "$task" --clients 5 --seeds "$n" --rounds "$r" --local-steps "$steps" \
+    --chunk-rounds 1 --checkpoint-every 5 --env.backend mujoco --no-progress "${sizes[@]}" "$@" "${resume[@]}" \
+    --out "$root/$part-$task" --name "$name" >> "$logs/$name.log" 2>&1
+  echo "   $name rc $? $(grep -c . "$root/$part-$task/$name/metrics.jsonl" 2>/dev/null) rows"
+}
+
+pack() {  # the runs' records (no checkpoints), the logs and the report, in one file
+  (cd "$root" && find "$part-$task" "logs-$part-$task" -maxdepth 2 -type f \( -name "*.json" -o -name "*.jsonl" \
+    -o -name "*.md" -o -name "*.csv" -o -name "*.png" -o -name "*.log" \) -print0 \
+    | tar --null -czf - -T -) > "$out/collapse-$part-$task.tgz"
+}
+
+case $part in
+  diagnose)
+    export XLA_PYTHON_CLIENT_MEM_FRACTION=0.1  # nine processes on one card
+    d=(--diagnose-returns)
+    one QAvg "$seeds" "$drounds" --method QAvg "${d[@]}" &
+    one ST+QAvg "$seeds" "$drounds" --method ST+QAvg "${d[@]}" &
+    one AM+QAvg "$seeds" "$drounds" --method AM+QAvg "${d[@]}" &
+    one Ours+QAvg "$seeds" "$drounds" --method Ours+QAvg "${d[@]}" &
+    one Ours+QAvg-no-drop-grow "$seeds" "$drounds" --method Ours+QAvg --sparse.drop-fraction 0 "${d[@]}" &
+    one Ours+QAvg-holders "$seeds" "$drounds" --method Ours+QAvg --sparse.average holders "${d[@]}" &
+    one Ours+QAvg-step-tenth "$seeds" "$drounds" --method Ours+QAvg --aux.step-size 3e-6 "${d[@]}" &
+    one Ours+QAvg-literal-l1 "$seeds" "$drounds" --method Ours+QAvg --aux.l1 literal "${d[@]}" &
+    one Ours+QAvg-shared-aux "$seeds" "$drounds" --method Ours+QAvg --aux.share aggregate "${d[@]}" &
+    wait
+    ;;
+  verdict)
+    export XLA_PYTHON_CLIENT_MEM_FRACTION=0.22  # four processes on one card
+    for m in QAvg ST+QAvg AM+QAvg Ours+QAvg; do one "$m" "$vseeds" "$rounds" --method "$m" & done
+    wait
+    ;;
+  bench)
+    base=${BASE:?BASE: a folder with the other checkout}
+    for i in 1 2 3; do
+      for code in "$base" .; do  # python3 -m imports from the working directory first
+        (cd "$code" && timeout -k 10 "$limit" ${PYTHON:-python3} -m experiments.cli bench --task "$task" --clients 5 \
+          --seeds 1,5 --steps "$bench_steps" --repeats 5 --backend mujoco "${bench_sizes[@]}" 2>&1) \
+          | grep --line-buffered "client-updates/s (" | sed "s|^|$([[ $code == . ]] && echo new || echo base) $i |" \
+          | tee -a "$logs/bench.log"
+      done
+    done
+    ;;
+  *) echo "part: got $part; allowed: diagnose, verdict TASK, bench"; exit 2 ;;
+esac
+if [[ $part != bench ]] && ls "$root/$part-$task"/*/summary.json > /dev/null 2>&1; then
+  $fdrl report "$root/$part-$task" --iqm > "$logs/report.log" 2>&1 || cat "$logs/report.log"
+  grep -A30 -i "comparisons\|verdict" "$root/$part-$task/report.md" 2>/dev/null | head -40
+fi
+pack
