@@ -74,6 +74,7 @@ def _plot(runs: list[dict], series: Series, ylabel: str, title: str, path: Path)
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
 
     fig, ax = plt.subplots(figsize=(7, 4.2))
     for r in runs:
@@ -85,6 +86,7 @@ def _plot(runs: list[dict], series: Series, ylabel: str, title: str, path: Path)
         mean, std = np.nanmean(values, 1), np.nanstd(values, 1)
         ax.plot(x, mean, label=r["cell"]["row"], lw=1.4)
         ax.fill_between(x, mean - std, mean + std, alpha=0.2)
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_xlabel("communication round")
     ax.set_ylabel(ylabel)
     ax.set_title(title)
