@@ -42,6 +42,13 @@ METRIC_NAMES = ("critic_loss", "q", "actor_loss", "aux_l1", "aux_l2", "aux_j1", 
                 "actor_step_norm", "aux_step_norm", "q_abs_max")
 # the diagnostics recorded on exactly the steps of another metric share its flag: fewer per-step buffers
 SHARED_FLAGS = {"actor_step_norm": "actor_loss", "aux_step_norm": "aux_l1", "q_abs_max": "q"}
+AM_METRICS = ("aux_l1", "aux_l2", "aux_j1", "aux_j2", "aux_step_norm")
+
+
+def metric_names(config: Config) -> tuple[str, ...]:
+    """The metrics that `config`'s steps record: AM's only under AM (every one is a buffer written at
+    every step of the local phase)."""
+    return tuple(n for n in METRIC_NAMES if config.am or n not in AM_METRICS)
 
 
 def _flag(name: str) -> str:
@@ -59,24 +66,25 @@ class ClientFns(NamedTuple):
     evaluate: Callable[..., jax.Array]
 
 
-def _zeros_metrics() -> dict:
-    return {name: jnp.zeros(()) for name in dict.fromkeys([*METRIC_NAMES, *map(_flag, METRIC_NAMES)])}
+def _zeros_metrics(names: tuple[str, ...] = METRIC_NAMES) -> dict:
+    return {name: jnp.zeros(()) for name in dict.fromkeys([*names, *map(_flag, names)])}
 
 
 def _record(metrics: dict, values: dict) -> dict:
+    """`metrics` with those of `values` that it holds recorded (their flags set)."""
     metrics = dict(metrics)
     for name, v in values.items():
-        if name in METRIC_NAMES:
+        if name in METRIC_NAMES and name in metrics:
             metrics[name] = jnp.asarray(v, jnp.float32)
             metrics[_flag(name)] = jnp.ones(())
     return metrics
 
 
-def _reduce_steps(per_step: dict) -> dict:
+def _reduce_steps(per_step: dict, names: tuple[str, ...] = METRIC_NAMES) -> dict:
     """Each metric over the steps that recorded it: the mean, or the maximum for `MAX_REDUCED`; with its
     count of steps (name + "_n")."""
     out = {}
-    for name in METRIC_NAMES:
+    for name in names:
         flag = per_step[_flag(name)]
         n = jnp.sum(flag)
         if name in MAX_REDUCED:
@@ -111,9 +119,10 @@ def make_client_update(config: Config, env: DynamicEnv, strategy: Strategy) -> C
     n_local = local_steps(config)
     s_cfg = config.sparse
     topology_on = config.st and s_cfg.sparsity > 0 and s_cfg.drop_fraction > 0
+    names = metric_names(config)
     env_and_learn = _make_env_and_learn(config, env, td3, _make_learn(config, strategy, td3))
     next_topology_step, topology = _make_topology(config)
-    segments = _make_segments(n_local, env_and_learn, next_topology_step, topology)
+    segments = _make_segments(n_local, env_and_learn, next_topology_step, topology, names)
 
     def step(client: ClientState, t: jax.Array, reset_axis: str | None = None) -> tuple[ClientState, dict]:
         """One env step, (after warm-up) one gradient update, and drop/grow where it is due. `t`: global
@@ -135,7 +144,7 @@ def make_client_update(config: Config, env: DynamicEnv, strategy: Strategy) -> C
         else:
             client, per_step = jax.lax.scan(lambda c, t: step(c, t, reset_axis), client, t0 + jnp.arange(n_local))
             changed = {}
-        return client, {**_reduce_steps(per_step), **changed}
+        return client, {**_reduce_steps(per_step, names), **changed}
 
     def evaluate_actor(actor: dict, centre: Any, key: jax.Array, like: EpisodeState) -> jax.Array:
         return evaluate(td3, env, actor, centre, key, config.env.eval_episodes, like)
@@ -220,7 +229,7 @@ def _make_topology(config: Config) -> tuple[Callable, Callable]:
 
 
 def _make_env_and_learn(config: Config, env: DynamicEnv, td3: TD3, learn: Callable) -> Callable:
-    t_cfg, warmup, max_a = config.td3, config.td3.warmup_steps, env.max_action
+    t_cfg, warmup, max_a, names = config.td3, config.td3.warmup_steps, env.max_action, metric_names(config)
 
     def env_and_learn(client: ClientState, t: jax.Array, reset_axis: str | None
                       ) -> tuple[ClientState, dict, jax.Array]:
@@ -237,7 +246,7 @@ def _make_env_and_learn(config: Config, env: DynamicEnv, td3: TD3, learn: Callab
         ep_return = client.episode_return + res.reward
         done = res.terminated | res.truncated
 
-        metrics = _zeros_metrics()
+        metrics = _zeros_metrics(names)
         metrics = jax.tree.map(
             lambda old, new: jnp.where(done, new, old),
             metrics,
@@ -263,14 +272,14 @@ def _make_env_and_learn(config: Config, env: DynamicEnv, td3: TD3, learn: Callab
 
 
 def _make_segments(n_local: int, env_and_learn: Callable, next_topology_step: Callable,
-                   topology: Callable) -> Callable:
+                   topology: Callable, names: tuple[str, ...]) -> Callable:
     def segments(client: ClientState, t0: jax.Array, reset_axis: str | None) -> tuple[ClientState, dict]:
         """The steps t0 .. t0 + N_c - 1 as `step` runs them, in segments that each end at a drop/grow step
         (or the phase's end), with drop/grow's conditional between segments instead of in every step.
         Inside a step's loop XLA copied every mask twice per step (the conditional's pass-through branch
         and its output into the loop's carry); between segments that happens once per segment."""
         t_end = t0 + n_local
-        per_step = {name: jnp.zeros((n_local,)) for name in _zeros_metrics()}
+        per_step = {name: jnp.zeros((n_local,)) for name in _zeros_metrics(names)}
 
         def one_step(carry):
             client, t, per_step, _ = carry

@@ -106,7 +106,7 @@ def test_dense_baseline_has_full_masks_and_no_aux():
     for m in jax.tree.leaves(state.clients.agent.actor.masks):
         assert bool(np.all(m))
     np.testing.assert_allclose(metrics["upload_bytes_dense"], metrics["upload_bytes_dense"][0, 0, 0])
-    assert "aux_l2" in metrics and float(metrics["aux_l2_n"].sum()) == 0.0
+    assert "aux_l2" not in metrics and "aux_step_norm" not in metrics  # no AM: its metrics are not recorded
 
 
 def test_seeds_batched_equal_separate_runs(st_runs):
