@@ -8,7 +8,7 @@ from typing import Callable
 
 import numpy as np
 
-from fdrl_jax.diagnostics import DIAGNOSTICS, is_diagnostic
+from fdrl_jax.diagnostics import DIAGNOSTICS, family, is_diagnostic
 from experiments.run_folder import safe_name
 
 # a run's rows -> (rounds (n,), values (n, seeds)), NaN where a seed's row lacks the value
@@ -33,8 +33,7 @@ def diagnostic_names(runs: list[dict]) -> list[str]:
     """The diagnostics that any of `runs` recorded, in `DIAGNOSTICS`' order (networks sorted)."""
     found = {k for r in runs for row in r["rows"] for k in row if is_diagnostic(k)}
     order = list(DIAGNOSTICS)
-    return sorted(found, key=lambda n: (next(i for i, p in enumerate(order) if n == p or
-                                             (p.endswith("/") and n.startswith(p))), n))
+    return sorted(found, key=lambda n: (order.index(family(n)), n))
 
 
 def figure_path(out: Path, kind: str, table_key: str, column: str) -> Path:

@@ -36,8 +36,15 @@ DIAGNOSTICS = {
 MAX_REDUCED = ("q_abs_max",)  # reduced by the maximum (over steps, clients), not the mean
 
 
+def family(name: str) -> str | None:
+    """The `DIAGNOSTICS` entry that metric `name` is one of (`prune_mass/` for `prune_mass/actor`), or None."""
+    if name in DIAGNOSTICS:
+        return name
+    return next((p for p in DIAGNOSTICS if p.endswith("/") and name.startswith(p)), None)
+
+
 def is_diagnostic(name: str) -> bool:
-    return name in DIAGNOSTICS or any(p.endswith("/") and name.startswith(p) for p in DIAGNOSTICS)
+    return family(name) is not None
 
 
 def tree_norm(tree: Tree) -> jax.Array:
