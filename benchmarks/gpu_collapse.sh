@@ -7,11 +7,16 @@
 #             drop/grow, with the mean over holders, with a tenth of AM's step size, with the literal L1
 #             and with the auxiliary model aggregated; 5 clients x 2 seeds, DROUNDS rounds; every
 #             diagnostic on (nine processes: a part for several calls)
+#   screen    the step AM takes, on halfcheetah and hopper: Ours+QAvg with the normalized step at alpha =
+#             the learning rate and a tenth of it, hopper's QAvg and Ours+QAvg with the default raw step
+#             beside them; 5 clients x 2 seeds, DROUNDS rounds, every diagnostic on
+#   ablate    the Pendulum and CartPole grids of RESULTS.md (experiments/grids/ablate*.toml: QAvg, ST+,
+#             AM+ and Ours+QAvg, 10 seeds), one process per cell, then `fdrl report` of each grid
 #   verdict   TASK: QAvg, ST+QAvg, AM+QAvg, Ours+QAvg on the paper's setting (5 clients x 5 seeds,
 #             psi = 0, 10,000 local steps a round, ROUNDS rounds), then `fdrl report` with the verdicts
 #   bench     Ours+QAvg's client-updates/s against the code of BASE (a folder holding another checkout's
 #             fdrl_jax, envs and experiments, e.g. `git archive REV fdrl_jax envs experiments | tar -x -C
-#             .base`), alternated three times, at K = 5 and 5 x 5 seeds
+#             .base`), alternated three times, at K = 5 (BENCH_SEEDS=1,5 adds 5 x 5 seeds)
 # All runs of a part go side by side on the card, each under `timeout LIMIT` (its SIGTERM lets a run
 # finish its round and checkpoint), and resume from runs/collapse/ where an earlier call left them, so a
 # part is run again until its runs finish. What the report needs is packed into $OUT/collapse-PART.tgz.
@@ -35,8 +40,9 @@ else
 fi
 
 one() {  # one NAME SEEDS ROUNDS ARGS...: a run of $task on MuJoCo C, resumed where it stopped
-  local name=$1 n=$2 r=$3 resume=()
+  local name=$1 n=$2 r=$3 resume=() logs=$root/logs-$part-$task
   shift 3
+  mkdir -p "$logs"
   [[ -d $root/$part-$task/$name ]] && resume=(--resume)
   timeout -k 180 "$limit" $fdrl run --task "$task" --clients 5 --seeds "$n" --rounds "$r" --local-steps "$steps" \
     --chunk-rounds 1 --checkpoint-every 5 --env.backend mujoco --no-progress "${sizes[@]}" "$@" "${resume[@]}" \
@@ -44,10 +50,10 @@ one() {  # one NAME SEEDS ROUNDS ARGS...: a run of $task on MuJoCo C, resumed wh
   echo "   $name rc $? $(grep -c . "$root/$part-$task/$name/metrics.jsonl" 2>/dev/null) rows"
 }
 
-pack() {  # the runs' records (no checkpoints), the logs and the report, in one file
-  (cd "$root" && find "$part-$task" "logs-$part-$task" -maxdepth 2 -type f \( -name "*.json" -o -name "*.jsonl" \
+pack() {  # the runs' records (no checkpoints), the logs and the reports, in one file
+  (cd "$root" && find "$part"-* "logs-$part"-* -maxdepth 2 2>/dev/null -type f \( -name "*.json" -o -name "*.jsonl" \
     -o -name "*.md" -o -name "*.csv" -o -name "*.png" -o -name "*.log" \) -print0 \
-    | tar --null -czf - -T -) > "$out/collapse-$part-$task.tgz"
+    | tar --null -czf - -T -) > "$out/collapse-$part.tgz"
 }
 
 case $part in
@@ -65,6 +71,36 @@ case $part in
     one Ours+QAvg-shared-aux "$seeds" "$drounds" --method Ours+QAvg --aux.share aggregate "${d[@]}" &
     wait
     ;;
+  screen)
+    export XLA_PYTHON_CLIENT_MEM_FRACTION=0.14  # six processes on one card
+    d=(--diagnose-returns)
+    for task in halfcheetah hopper; do
+      one Ours+QAvg-normalized "$seeds" "$drounds" --method Ours+QAvg --aux.step normalized "${d[@]}" &
+      one Ours+QAvg-normalized-tenth "$seeds" "$drounds" --method Ours+QAvg --aux.step normalized \
+        --aux.step-size 3e-5 "${d[@]}" &
+    done
+    task=hopper
+    one QAvg "$seeds" "$drounds" --method QAvg "${d[@]}" &
+    one Ours+QAvg "$seeds" "$drounds" --method Ours+QAvg "${d[@]}" &
+    wait
+    ;;
+  ablate)
+    export XLA_PYTHON_CLIENT_MEM_FRACTION=0.1  # eight processes on one card
+    for grid in ablate ablate_cartpole; do
+      file=experiments/grids/$grid.toml
+      if [[ -n ${SMALL:-} ]]; then  # the same cells, two rounds of a few steps
+        file=$root/$grid-small.toml
+        sed 's/^seeds = .*/seeds = 2\nrounds = 2\nlocal_steps = 20\n"td3.hidden" = 16\n"td3.warmup_steps" = 10/' \
+          "experiments/grids/$grid.toml" > "$file"
+      fi
+      prefix=$(sed -n 's/^name = "\(.*\)"/\1/p' "$file")-$(sed -n 's/^task = "\(.*\)"/\1/p' "$file")
+      for m in qavg st+qavg am+qavg ours+qavg; do
+        timeout -k 120 "$limit" $fdrl grid "$file" --only "$prefix-$m" --out "$root/ablate-$grid" --resume \
+          --checkpoint-every 10 --no-progress >> "$logs/$grid-$m.log" 2>&1 &
+      done
+    done
+    wait
+    ;;
   verdict)
     export XLA_PYTHON_CLIENT_MEM_FRACTION=0.22  # four processes on one card
     for m in QAvg ST+QAvg AM+QAvg Ours+QAvg; do one "$m" "$vseeds" "$rounds" --method "$m" & done
@@ -75,7 +111,7 @@ case $part in
     for i in 1 2 3; do
       for code in "$base" .; do  # python3 -m imports from the working directory first
         (cd "$code" && timeout -k 10 "$limit" ${PYTHON:-python3} -m experiments.cli bench --task "$task" --clients 5 \
-          --seeds 1,5 --steps "$bench_steps" --repeats 5 --backend mujoco "${bench_sizes[@]}" 2>&1) \
+          --seeds "${BENCH_SEEDS:-1}" --steps "$bench_steps" --repeats 5 --backend mujoco "${bench_sizes[@]}" 2>&1) \
           | grep --line-buffered "client-updates/s (" | sed "s|^|$([[ $code == . ]] && echo new || echo base) $i |" \
           | tee -a "$logs/bench.log"
       done
@@ -83,8 +119,10 @@ case $part in
     ;;
   *) echo "part: got $part; allowed: diagnose, verdict TASK, bench"; exit 2 ;;
 esac
-if [[ $part != bench ]] && ls "$root/$part-$task"/*/summary.json > /dev/null 2>&1; then
-  $fdrl report "$root/$part-$task" --iqm > "$logs/report.log" 2>&1 || cat "$logs/report.log"
-  grep -A30 -i "comparisons\|verdict" "$root/$part-$task/report.md" 2>/dev/null | head -40
-fi
+for dir in "$root/$part"-*/; do  # a report holds one run per cell: the verdicts' parts
+  [[ $part == verdict || $part == ablate ]] || break
+  ls "$dir"*/summary.json > /dev/null 2>&1 || continue
+  $fdrl report "$dir" --iqm > "$dir/report.log" 2>&1 || cat "$dir/report.log"
+  grep -A30 -i "comparisons\|verdict" "$dir/report.md" 2>/dev/null | head -40
+done
 pack

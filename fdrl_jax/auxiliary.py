@@ -11,12 +11,15 @@ from fdrl_jax.replay import Batch
 from fdrl_jax.sparse import apply_masks
 from fdrl_jax.td3 import ADAM_B2, ADAM_EPS, TD3, AgentState, adam_step, actor_loss, td_target
 
+NORM_FLOOR = 1e-6  # guards the normalized step's divisor only where theta-hat's outputs are all ~0
+
 
 def aux_actor_step(td3: TD3, aux_variables: dict, actor_variables: dict, batch: Batch, scale=None) -> dict:
-    """theta-bar_mu = theta_mu + alpha_aux * scale * grad_theta_mu mean_D0 theta-hat(phi(s), s, a)  (Eq. 5).
+    """theta-bar_mu = theta_mu + alpha_aux * scale * grad_theta_mu L_a, L_a = mean_D0 theta-hat(phi(s), s, a)
+    (Eq. 5), divided by mean_D0 |theta-hat| (a constant) under `--aux.step normalized`.
 
-    `scale`: params-shaped per-weight factors (`adam_scale`, for `--aux.step adam`), or None for the plain
-    gradient step. Differentiable in `aux_variables` (this is what the meta-gradient flows through)."""
+    `scale`: params-shaped per-weight factors (`adam_scale`, for `--aux.step adam`), or None.
+    Differentiable in `aux_variables` (this is what the meta-gradient flows through)."""
     return _aux_step(td3, aux_variables, actor_variables, batch, scale)[0]
 
 
@@ -26,9 +29,16 @@ def _aux_step(td3: TD3, aux_variables: dict, actor_variables: dict, batch: Batch
 
     def aux_value(actor_params):
         _, phi = td3.actor.apply({"params": actor_params, "masks": masks}, batch.obs)
-        return jnp.mean(td3.aux.apply(aux_variables, phi, batch.obs, batch.action))
+        values = td3.aux.apply(aux_variables, phi, batch.obs, batch.action)
+        return jnp.mean(values), jnp.mean(jnp.abs(values))
 
-    grads = jax.grad(aux_value)(actor_variables["params"])
+    if td3.aux_step == "normalized":
+        # L_a in units of its own scale, so that the step does not grow with the return's; the divisor is
+        # a constant for the step in theta but not for the meta-gradient, which flows through it too
+        (_, size), grads = jax.value_and_grad(aux_value, has_aux=True)(actor_variables["params"])
+        grads = jax.tree.map(lambda g: g / jnp.maximum(size, NORM_FLOOR), grads)
+    else:
+        grads = jax.grad(lambda p: aux_value(p)[0])(actor_variables["params"])
     if scale is not None:
         grads = jax.tree.map(jnp.multiply, grads, scale)
     step = apply_masks(jax.tree.map(lambda g: td3.aux_step_size * g, grads), masks)

@@ -20,7 +20,7 @@ class ConfigError(ValueError):
 
 
 BUFFER_DTYPES = ("float32", "bfloat16", "float16")
-AUX_STEPS = ("raw", "adam")
+AUX_STEPS = ("raw", "normalized", "adam")
 
 
 @dataclass(frozen=True)
@@ -63,12 +63,14 @@ class AuxConfig:
 
     lr: float = 3e-4
     # alpha_aux of the differentiable actor step; None = AUX_STEP_FRACTION[step] x the actor's lr: a tenth for
-    # the raw step, a plain gradient of a value of the return's scale that the learning rate itself makes
-    # dominate the actor's update; the lr itself for the adam step (docs/design.md §2.2, RESULTS.md)
+    # the raw step, a gradient of a value of the return's scale that the lr itself makes dominate the
+    # actor's update; the lr itself ("alpha is the learning rate") for the normalized and adam steps
+    # (docs/design.md §2.2, RESULTS.md)
     step_size: float | None = None
     l1: str = "td"  # td (aux model's own TD loss) | literal (Eq. 7 as printed: zero gradient for the aux model)
-    # the auxiliary step: raw (alpha_aux times the raw gradient) | adam (the gradient scaled as the actor's
-    # Adam scales its own, by 1 / (sqrt(nu-hat) + eps) of the actor's second moment)
+    # the auxiliary step: raw (the gradient of L_a = mean theta-hat) | normalized (the gradient of
+    # L_a / mean |theta-hat|, free of the return's scale) | adam (L_a's gradient scaled as the actor's Adam
+    # scales its own, by 1 / (sqrt(nu-hat) + eps) of the actor's second moment)
     step: str = "raw"
     # the auxiliary model: aggregate (uploaded, averaged and pruned with the global model, as the paper counts
     # it in each client's communication) | local (never leaves its client); FRD shares no weights: local
@@ -187,7 +189,7 @@ class Config:
 
 
 DISPLAY_NAMES = {"qavg": "QAvg", "frl": "FRL", "fedkl": "FedKL", "frd": "FRD", "afedpg": "AFedPG", "sccd": "SCCD"}
-AUX_STEP_FRACTION = {"raw": 0.1, "adam": 1.0}  # alpha_aux's default, times the actor's learning rate
+AUX_STEP_FRACTION = {"raw": 0.1, "normalized": 1.0, "adam": 1.0}  # alpha_aux's default, times the actor's learning rate
 TD3_DEFAULTS = {"actor_lr": 3e-4, "critic_lr": 3e-4, "gamma": 0.99, "warmup_steps": 1000}
 METHOD_ALIASES = {"fedavg": "qavg", "qavg": "qavg", "frl": "frl", "fedkl": "fedkl", "frd": "frd", "afedpg": "afedpg",
                   "sccd": "sccd"}

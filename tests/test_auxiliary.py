@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from jax.flatten_util import ravel_pytree
 
-from fdrl_jax.auxiliary import adam_scale, aux_actor_step, aux_loss, update_aux
+from fdrl_jax.auxiliary import _aux_step, adam_scale, aux_actor_step, aux_loss, update_aux
 from fdrl_jax.config import AuxConfig, TD3Config
 from fdrl_jax.replay import Batch
 from fdrl_jax.td3 import actor_loss, init_agent, make_td3, td_target, update_actor
@@ -17,9 +17,9 @@ def _batch(key, n):
                  jax.random.normal(k[2], (n,)), jax.random.normal(k[3], (n, 3)), jnp.zeros(n))
 
 
-def _setup(l1="td", step_size=0.05):
+def _setup(l1="td", step_size=0.05, step="raw"):
     config = small_config(td3=TD3Config(hidden=6, batch_size=5, warmup_steps=5),
-                          aux=AuxConfig(l1=l1, step_size=step_size))
+                          aux=AuxConfig(l1=l1, step_size=step_size, step=step))
     td3 = make_td3(config, 3, 1, 2.0)
     agent = init_agent(td3, jax.random.key(0), jax.random.key(1))
     # nonzero aux biases so that no ReLU sits exactly at a kink
@@ -27,10 +27,10 @@ def _setup(l1="td", step_size=0.05):
     return td3, agent, _batch(jax.random.key(2), 5), _batch(jax.random.key(3), 5)
 
 
-@pytest.mark.parametrize("l1", ["td", "literal"])
-def test_meta_gradient_matches_central_finite_differences_float64(l1):
+@pytest.mark.parametrize("l1,step", [("td", "raw"), ("literal", "raw"), ("td", "normalized")])
+def test_meta_gradient_matches_central_finite_differences_float64(l1, step):
     with jax.enable_x64(True):
-        td3, agent, batch, aux_batch = _setup(l1)
+        td3, agent, batch, aux_batch = _setup(l1, step=step)
         agent = jax.tree.map(lambda x: x.astype(jnp.float64) if jnp.issubdtype(x.dtype, jnp.floating) else x, agent)
         batch = jax.tree.map(lambda x: x.astype(jnp.float64), batch)
         aux_batch = jax.tree.map(lambda x: x.astype(jnp.float64), aux_batch)
@@ -127,3 +127,32 @@ def test_the_adam_step_scales_the_gradient_as_the_actors_adam_does():
     for new, old, g, s in zip(*map(jax.tree.leaves, (stepped, agent.actor.params, grads, scale))):
         np.testing.assert_allclose(new, old + td3.aux_step_size * g * s, rtol=1e-5, atol=1e-7)
     assert adam_scale(make_td3(small_config(), 3, 1, 2.0), agent.actor.opt_state) is None  # raw: no scale
+
+
+def _scale_aux_output(agent, c):
+    """The agent with theta-hat's output multiplied by c (its last layer's kernel and bias)."""
+    last = sorted(agent.aux.params["SparseMLP_0"])[-1]
+    params = jax.tree.map(lambda x: x, agent.aux.params)
+    params["SparseMLP_0"][last] = jax.tree.map(lambda x: c * x, params["SparseMLP_0"][last])
+    return agent.replace(aux=agent.aux.with_params(params))
+
+
+def test_the_normalized_step_divides_the_gradient_by_the_aux_models_scale_and_ignores_it():
+    td3, agent, batch, _ = _setup(step_size=1e-3, step="normalized")
+    stepped = aux_actor_step(td3, agent.aux.variables, agent.actor.variables, batch)
+    grads = jax.grad(lambda p: aux_value(td3, agent, p, batch))(agent.actor.params)
+    _, phi = td3.actor.apply(agent.actor.variables, batch.obs)
+    scale = float(jnp.mean(jnp.abs(td3.aux.apply(agent.aux.variables, phi, batch.obs, batch.action))))
+    assert 0 < scale != pytest.approx(1.0)
+    for new, old, g in zip(*map(jax.tree.leaves, (stepped, agent.actor.params, grads))):
+        np.testing.assert_allclose(new, old + 1e-3 * np.asarray(g) / scale, rtol=1e-5, atol=1e-8)
+    # theta-hat's output 40x larger (a return of 40x the scale): the same step; the raw step 40x larger
+    big = _scale_aux_output(agent, 40.0)
+    for new, same in zip(jax.tree.leaves(stepped), jax.tree.leaves(
+            aux_actor_step(td3, big.aux.variables, big.actor.variables, batch))):
+        np.testing.assert_allclose(same, new, rtol=1e-5, atol=1e-8)
+    raw, _, _, _ = _setup(step_size=1e-3, step="raw")
+    small_norm, big_norm = (_aux_step(raw, a.aux.variables, a.actor.variables, batch)[1] for a in (agent, big))
+    assert float(big_norm) == pytest.approx(40.0 * float(small_norm), rel=1e-5)
+    normalized_norm = _aux_step(td3, agent.aux.variables, agent.actor.variables, batch)[1]
+    assert float(normalized_norm) == pytest.approx(float(small_norm) / scale, rel=1e-5)
