@@ -5,10 +5,16 @@ BIN := $(VENV)/bin
 
 .PHONY: run test test-all clean
 
-# pip byte-compiles the installed packages one file at a time; compileall spreads that over every core
+# pip byte-compiles the installed packages one file at a time; compileall spreads that over every core.
+# `make run` installs what the main job needs; the test targets add the test extra (Flower, Box2D, pytest).
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q --no-compile -e .
+	$(BIN)/python -m compileall -q -j 0 $(VENV)/lib > /dev/null
+	touch $@
+
+$(BIN)/.installed-test: $(BIN)/.installed
 	$(BIN)/python -m pip install -q --no-compile -e '.[test]'
 	$(BIN)/python -m compileall -q -j 0 $(VENV)/lib > /dev/null
 	touch $@
@@ -16,11 +22,12 @@ $(BIN)/.installed: pyproject.toml
 run: $(BIN)/.installed
 	$(BIN)/fdrl run $(ARGS)
 
-# test: the fast tier (what CI runs); test-all adds the tests marked slow (pyproject.toml's markers)
-test: $(BIN)/.installed
-	$(BIN)/python -m pytest -n 2 --dist worksteal -m "not slow" $(ARGS)
+# test: the fast tier (what CI runs), its 20 slowest tests listed at every run; test-all adds the tests
+# marked slow (pyproject.toml's markers)
+test: $(BIN)/.installed-test
+	$(BIN)/python -m pytest -n 2 --dist worksteal -m "not slow" --durations 20 $(ARGS)
 
-test-all: $(BIN)/.installed
+test-all: $(BIN)/.installed-test
 	$(BIN)/python -m pytest -n 2 --dist worksteal $(ARGS)
 
 clean:

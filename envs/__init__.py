@@ -10,7 +10,8 @@ from envs.base import Task, TaskUnavailable
 from envs.cartpole import CARTPOLE
 from envs.dynamic import NOISE_MODES, DynamicEnv, EpisodeState, StepResult
 from envs.host import BIPEDALWALKERHARDCORE, LUNARLANDER, HostTask, gymnasium_task
-from envs.mujoco import BACKENDS, HOST_BACKEND, MUJOCO_TASKS, default_backend, make_mujoco_task
+from envs.brax_envs import BACKENDS, HOST_BACKEND
+from envs.mujoco import MUJOCO_TASKS, default_backend, make_mujoco_task
 from envs.pendulum import PENDULUM
 
 CLASSIC_TASKS = ("cartpole", "pendulum")

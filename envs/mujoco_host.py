@@ -33,6 +33,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from envs.brax_envs import brax_env, mujoco_warnings_logged
+
 # Brax's model file of each task (brax/envs/assets), loaded as Brax loads it (bodies without joints fused)
 MODEL_FILES = {"halfcheetah": "half_cheetah.xml", "hopper": "hopper.xml", "walker2d": "walker2d.xml",
                "ant": "ant.xml", "humanoid": "humanoid.xml"}
@@ -59,11 +61,9 @@ def host_model(name: str):
     from brax.io import mjcf
     from etils import epath
 
-    from envs.mujoco import _mujoco_warnings_logged, brax_env
-
     brax_sys = brax_env(name, "mjx").sys
     path = epath.resource_path("brax") / "envs" / "assets" / MODEL_FILES[name]
-    with _mujoco_warnings_logged():
+    with mujoco_warnings_logged():
         spec = mujoco.MjSpec.from_string(mjcf.fuse_bodies(path.read_text()))
         for b, body in enumerate(spec.bodies[1:], start=1):  # the world body carries no sensors
             body.name = body.name or f"body{b}"  # a sensor names its body; naming one changes nothing else
@@ -235,9 +235,14 @@ def host_physics_of(pipeline: HostPipeline, params):
 def host_env(name: str):
     """A copy of Brax's environment of `name` whose physics pipeline is MuJoCo C on the host, and that
     pipeline (to set the physics of each call). One per task."""
-    from envs.mujoco import brax_env
-
     env = copy.copy(brax_env(name, "mjx"))  # shallow: its System is shared, never changed
     pipeline = HostPipeline(HostPhysics(host_model(name), env._n_frames))
     env.pipeline_init, env.pipeline_step = pipeline.init, pipeline.step  # instance attributes shadow Brax's
     return env, pipeline
+
+
+def host_engine(name: str):
+    """(the host environment of `name`, physics(params): the context in which its traced calls step those
+    per-client physics), as envs.mujoco's engines give them."""
+    env, pipeline = host_env(name)
+    return env, lambda params: host_physics_of(pipeline, params)

@@ -11,33 +11,33 @@ import argparse
 import os
 import signal
 import sys
-import tempfile
 from pathlib import Path
 from typing import Any, Callable
 
-from fdrl_jax.config import INT_LIMIT, Config, ConfigError, validate
-from experiments.args import OneLineParser, add_dataclass_flags, build_dataclass
+from fdrl_jax.config import Config, ConfigError, validate
+from fdrl_jax.flags import OneLineParser, add_dataclass_flags, build_dataclass
+from experiments import flag_types as ft
 
 
 def _run_control(p: argparse.ArgumentParser, out_default: str) -> None:
     # the default is checked in main, once --compile-only (which writes nothing) is known
-    p.add_argument("--out", type=_folder, default=None, help=f"folder of the run folders (default: {out_default})")
+    p.add_argument("--out", type=ft.folder, default=None, help=f"folder of the run folders (default: {out_default})")
     p.add_argument("--no-progress", action="store_true", help="no live progress bar; one line per chunk")
     restart = p.add_mutually_exclusive_group()  # together they would both keep and delete the checkpoints
     restart.add_argument("--force", action="store_true", help="rerun finished cells and start unfinished ones over")
     restart.add_argument("--resume", action="store_true", help="continue unfinished cells from their last checkpoint")
-    p.add_argument("--checkpoint-every", type=_non_negative_int, default=0, metavar="ROUNDS",
+    p.add_argument("--checkpoint-every", type=ft.non_negative_int, default=0, metavar="ROUNDS",
                    help="save the whole round state every ROUNDS rounds (default 0: only on Ctrl-C)")
     p.add_argument("--tensorboard", action="store_true", help="also write TensorBoard event files (tensorboardX)")
     p.add_argument("--compile-only", action="store_true",
                    help="compile each program and print its compile time and device memory; run and write nothing")
-    p.add_argument("--devices", type=_positive_int, default=None, metavar="N",
+    p.add_argument("--devices", type=ft.positive_int, default=None, metavar="N",
                    help="shard the clients over N devices (default: all of them when there are several)")
-    p.add_argument("--coordinator", type=_address, default=None, metavar="HOST:PORT",
+    p.add_argument("--coordinator", type=ft.address, default=None, metavar="HOST:PORT",
                    help="multi-host: process 0's address (else JAX_COORDINATOR_ADDRESS, or the cluster's own)")
-    p.add_argument("--num-processes", type=_positive_int, default=None, help="multi-host: number of processes")
-    p.add_argument("--process-id", type=_non_negative_int, default=None, help="multi-host: this process's index")
-    p.add_argument("--coordinator-timeout", type=_positive_int, default=300, metavar="SECONDS",
+    p.add_argument("--num-processes", type=ft.positive_int, default=None, help="multi-host: number of processes")
+    p.add_argument("--process-id", type=ft.non_negative_int, default=None, help="multi-host: this process's index")
+    p.add_argument("--coordinator-timeout", type=ft.positive_int, default=300, metavar="SECONDS",
                    help="multi-host: how long a process waits for the coordinator (default: 300)")
 
 
@@ -45,16 +45,17 @@ def _distributed(coordinator: str | None, num_processes: int | None, process_id:
     """jax.distributed.initialize from the flags, else from JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES /
     JAX_PROCESS_ID; nothing when neither names a coordinator (one process). Every value is checked before
     JAX is asked; a coordinator or peer that does not come within `timeout_s` is one line (rendezvous.py)."""
-    coordinator = coordinator or _env("JAX_COORDINATOR_ADDRESS", _address)
-    num_processes = num_processes or _env("JAX_NUM_PROCESSES", _positive_int)
-    process_id = process_id if process_id is not None else _env("JAX_PROCESS_ID", _non_negative_int)
+    coordinator = coordinator or ft.env_value("JAX_COORDINATOR_ADDRESS", ft.address)
+    num_processes = num_processes or ft.env_value("JAX_NUM_PROCESSES", ft.positive_int)
+    process_id = process_id if process_id is not None else ft.env_value("JAX_PROCESS_ID", ft.non_negative_int)
     if coordinator is None:
         if num_processes not in (None, 1) or process_id not in (None, 0):
             raise ConfigError("coordinator", "--num-processes and --process-id need --coordinator HOST:PORT (as "
                               "flags or as JAX_NUM_PROCESSES, JAX_PROCESS_ID and JAX_COORDINATOR_ADDRESS)")
         return
     if num_processes is None or process_id is None:
-        raise ConfigError("coordinator", "needs --num-processes and --process-id (or JAX_NUM_PROCESSES, JAX_PROCESS_ID)")
+        raise ConfigError("coordinator",
+                          "needs --num-processes and --process-id (or JAX_NUM_PROCESSES, JAX_PROCESS_ID)")
     if not 0 <= process_id < num_processes:
         raise ConfigError("process_id", f"got {process_id}; must be in [0, {num_processes})")
     from experiments.rendezvous import RendezvousError, meet
@@ -67,23 +68,6 @@ def _distributed(coordinator: str | None, num_processes: int | None, process_id:
 
     jax.config.update("jax_cpu_collectives_implementation", "gloo")  # CPU backend only: collectives across processes
     jax.distributed.initialize(coordinator, num_processes, process_id, initialization_timeout=timeout_s)
-
-
-def _env(name: str, parse: Callable[[str], Any]) -> Any:
-    """An environment variable, read as a flag of the same meaning would be; None when unset."""
-    if name not in os.environ:
-        return None
-    try:
-        return parse(os.environ[name])
-    except argparse.ArgumentTypeError as err:
-        raise ConfigError(name, str(err)) from None
-
-
-def _address(text: str) -> str:
-    host, colon, port = text.strip().rpartition(":")
-    if not colon or not host or not port.isdigit() or not 1 <= int(port) <= 65535:
-        raise argparse.ArgumentTypeError(f"got {text!r}; expected HOST:PORT with a port in 1..65535")
-    return text.strip()
 
 
 def _parser() -> OneLineParser:
@@ -116,9 +100,9 @@ def _add_table(sub) -> None:
                            description="Tables: 1 MuJoCo x psi, 2 Gym tasks, 3 ST/AM ablation, 4 sparsity, 5 clients.")
     table.add_argument("number", type=int, help="1, 2, 3, 4 or 5")
     table.add_argument("--scale", type=float, default=1.0, help="multiply rounds and warm-up by this, in (0, 1]")
-    table.add_argument("--only", type=_patterns, default=None,
+    table.add_argument("--only", type=ft.patterns, default=None,
                        help="comma list of cell-name patterns (substring or glob), e.g. pendulum,*ours+sccd*")
-    table.add_argument("--seeds", type=_positive_int, default=5, help="seeds per cell (default: 5)")
+    table.add_argument("--seeds", type=ft.positive_int, default=5, help="seeds per cell (default: 5)")
     table.add_argument("--report", action="store_true", help="write the report when the table is done")
     _run_control(table, "runs/tableN")
 
@@ -127,7 +111,7 @@ def _add_grid(sub) -> None:
     """`fdrl grid FILE`: the cells of a TOML grid."""
     grid = sub.add_parser("grid", help="run the cells of a TOML grid file", description="See experiments/grid.py.")
     grid.add_argument("file", help="the grid's TOML file")
-    grid.add_argument("--only", type=_patterns, default=None, help="comma list of cell-name patterns")
+    grid.add_argument("--only", type=ft.patterns, default=None, help="comma list of cell-name patterns")
     grid.add_argument("--report", action="store_true", help="write the report when the grid is done")
     _run_control(grid, "runs/<the grid file's name without .toml>")
 
@@ -137,7 +121,7 @@ def _add_report(sub) -> None:
     report = sub.add_parser("report", help="tables (Markdown, CSV), paired comparisons and learning curves of "
                                            "one or more folders of runs, merged")
     report.add_argument("folder", nargs="+", help="folders that hold run folders (e.g. the --out of fdrl run)")
-    report.add_argument("--out", type=_folder, default=None,
+    report.add_argument("--out", type=ft.folder, default=None,
                         help="where to write (default: the folder itself; required with several folders)")
     report.add_argument("--iqm", action="store_true", help="add the IQM over seeds with 95%% bootstrap intervals")
     report.add_argument("--no-plots", action="store_true")
@@ -150,26 +134,26 @@ def _add_bench(sub) -> None:
                              "masks) for each client count and number of batched seeds; see experiments/bench.py.")
     learner.add_argument("--task", default="pendulum", help="any task of fdrl run (default: pendulum)")
     learner.add_argument("--method", default="Ours+QAvg", help="a label of fdrl run (default: Ours+QAvg)")
-    learner.add_argument("--clients", type=_positive_ints, default="5,50,500", help="comma list (default: 5,50,500)")
-    learner.add_argument("--seeds", type=_positive_ints, default="1", help="comma list of batched seeds (default: 1)")
-    learner.add_argument("--steps", type=_positive_int, default=100, help="local steps per timed call (default: 100)")
-    learner.add_argument("--repeats", type=_positive_int, default=5, help="timed calls (default: 5)")
-    learner.add_argument("--hidden", type=_positive_int, default=256, help="network width (default: 256)")
-    learner.add_argument("--batch-size", type=_positive_int, default=256, help="minibatch (default: 256)")
+    learner.add_argument("--clients", type=ft.positive_ints, default="5,50,500", help="comma list (default: 5,50,500)")
+    learner.add_argument("--seeds", type=ft.positive_ints, default="1", help="comma list of batched seeds (default: 1)")
+    learner.add_argument("--steps", type=ft.positive_int, default=100, help="local steps per timed call (default: 100)")
+    learner.add_argument("--repeats", type=ft.positive_int, default=5, help="timed calls (default: 5)")
+    learner.add_argument("--hidden", type=ft.positive_int, default=256, help="network width (default: 256)")
+    learner.add_argument("--batch-size", type=ft.positive_int, default=256, help="minibatch (default: 256)")
     learner.add_argument("--plain", action="store_true", help="also time plain TD3 (no ST, no AM), side by side")
-    learner.add_argument("--backend", type=_backends, default="auto",
+    learner.add_argument("--backend", type=ft.backends, default="auto",
                          help="comma list of physics engines of the MuJoCo tasks, timed side by side "
                          "(auto, mjx, mujoco, ...; default: auto, the faster for each batch)")
-    learner.add_argument("--peer", type=_non_negative_int, default=0, metavar="N",
+    learner.add_argument("--peer", type=ft.non_negative_int, default=0, metavar="N",
                          help="also time stable-baselines3's TD3, N agents one after another (the bench extra)")
-    learner.add_argument("--peer-steps", type=_positive_int, default=1000,
+    learner.add_argument("--peer-steps", type=ft.positive_int, default=1000,
                          help="timed steps per SB3 agent (default: 1000)")
-    learner.add_argument("--devices", type=_positive_ints, default=None,
+    learner.add_argument("--devices", type=ft.positive_ints, default=None,
                          help="comma list: also time the sharded code path over that many devices")
-    learner.add_argument("--pieces", type=_positive_ints, default=None, metavar="K",
+    learner.add_argument("--pieces", type=ft.positive_ints, default=None, metavar="K",
                          help="comma list of client counts at which to also time each piece of the update "
                          "alone: where the time goes (experiments/bench_pieces.py)")
-    learner.add_argument("--out", type=_json_file, default=None, help="JSON file for the rows")
+    learner.add_argument("--out", type=ft.json_file, default=None, help="JSON file for the rows")
 
 
 def _add_bench_envs(sub) -> None:
@@ -180,16 +164,18 @@ def _add_bench_envs(sub) -> None:
         description="Times DynamicEnv.step (physics, auto-reset, per-client parameters) vmapped over a batch "
         "of environments and scanned in one jitted call; median of repeats after a warm-up.",
     )
-    bench.add_argument("--tasks", type=_names, default="pendulum,cartpole,halfcheetah,hopper,walker2d,ant,humanoid",
+    bench.add_argument("--tasks", type=ft.task_names,
+                       default="pendulum,cartpole,halfcheetah,hopper,walker2d,ant,humanoid",
                        help="comma list of tasks (default: the classic and MuJoCo tasks)")
-    bench.add_argument("--batches", type=_positive_ints, default="5,128,2048", help="comma list (default: 5,128,2048)")
-    bench.add_argument("--steps", type=_positive_int, default=100,
+    bench.add_argument("--batches", type=ft.positive_ints, default="5,128,2048",
+                       help="comma list (default: 5,128,2048)")
+    bench.add_argument("--steps", type=ft.positive_int, default=100,
                        help="steps per timed call for MuJoCo; 10x for the classic tasks (default: 100)")
-    bench.add_argument("--repeats", type=_positive_int, default=5, help="timed calls (default: 5)")
-    bench.add_argument("--backend", type=_backends, default="mjx,mujoco",
+    bench.add_argument("--repeats", type=ft.positive_int, default=5, help="timed calls (default: 5)")
+    bench.add_argument("--backend", type=ft.backends, default="mjx,mujoco",
                        help="comma list of physics engines of the MuJoCo tasks, timed side by side (default: "
                        "mjx,mujoco; also generalized, positional, spring)")
-    bench.add_argument("--out", type=_json_file, default=None, help="JSON file for the rows")
+    bench.add_argument("--out", type=ft.json_file, default=None, help="JSON file for the rows")
 
 
 def _version() -> str:
@@ -206,116 +192,6 @@ def _version() -> str:
             return f"{name} not installed"
 
     return f"fdrl_jax {__version__} ({', '.join(map(installed, ('jax', 'flax', 'optax', 'brax', 'mujoco-mjx')))})"
-
-
-def _names(text: str) -> list[str]:
-    import envs
-
-    names = [t.strip() for t in text.split(",") if t.strip()]
-    bad = [t for t in names if not envs.is_known_task(t)]
-    if not names or bad:
-        raise argparse.ArgumentTypeError(f"unknown task {bad[0] if bad else text!r}; allowed: {', '.join(sorted(envs.TASKS))}")
-    return names
-
-
-def _backends(text: str) -> list[str]:
-    from envs import BACKENDS
-
-    names = [t.strip() for t in text.split(",") if t.strip()]
-    bad = [t for t in names if t not in ("auto", *BACKENDS)]
-    if not names or bad:
-        raise argparse.ArgumentTypeError(f"got {bad[0] if bad else text!r}; allowed: auto, {', '.join(BACKENDS)}")
-    return names
-
-
-def _patterns(text: str) -> list[str]:
-    patterns = [t.strip() for t in text.split(",") if t.strip()]
-    if not patterns:
-        raise argparse.ArgumentTypeError(f"expected a comma list of cell-name patterns, got {text!r}")
-    return patterns
-
-
-def _path(text: str, what: str) -> Path:
-    if not text.strip() or "\0" in text:
-        raise argparse.ArgumentTypeError(f"expected a {what} path, got {text!r}")
-    return Path(text)
-
-
-def _exists(path: Path, text: str) -> bool:
-    """Whether `path` exists; a path that the system cannot even look up (a name too long) is refused."""
-    try:
-        return path.exists()
-    except OSError as err:
-        raise argparse.ArgumentTypeError(f"{text[:80]!r}: {err.strerror}") from None
-
-
-def _folder(text: str) -> str:
-    """A folder that exists or can be made: its nearest existing ancestor is a writable folder. Checked
-    before anything runs, so a mistyped --out fails in a line, not after the first chunk."""
-    path = _path(text, "folder")
-    existing = next(p for p in (path, *path.parents) if _exists(p, text))
-    if not existing.is_dir():
-        raise argparse.ArgumentTypeError(f"{text!r}: {existing} is a file, not a folder")
-    if (existing / "config.json").is_file() and (existing / "metrics.jsonl").is_file():
-        raise argparse.ArgumentTypeError(f"{text!r} is one run's folder; name the folder that holds the runs "
-                                         f"({existing.parent})")
-    if not _writable(existing):
-        raise argparse.ArgumentTypeError(f"{text!r}: cannot write in {existing}")
-    return text
-
-
-def _json_file(text: str) -> str:
-    """A new file, in a folder that exists: the rows are written after each measurement, and a file that
-    this command did not create is never replaced."""
-    path = _path(text, "file")
-    if _exists(path, text) or path.is_symlink():
-        what = "is a folder; expected a file name such as rows.json" if path.is_dir() else \
-            "exists; name a new file (nothing is replaced)"
-        raise argparse.ArgumentTypeError(f"{text!r} {what}")
-    parent = path.parent
-    if not parent.is_dir():
-        raise argparse.ArgumentTypeError(f"{text!r}: folder {parent} does not exist")
-    if not _writable(parent):  # the rows go to a temporary file there, renamed over the file (run_folder.write_json)
-        raise argparse.ArgumentTypeError(f"{text!r}: cannot write in {parent}")
-    return text
-
-
-def _writable(folder: Path) -> bool:
-    """Whether a file can be made in `folder`: tried, not asked, since os.access says yes to root even on a
-    read-only file system."""
-    try:
-        fd, probe = tempfile.mkstemp(prefix=".fdrl-", dir=folder)
-    except OSError:
-        return False
-    os.close(fd)
-    os.unlink(probe)
-    return True
-
-
-def _integer(text: str, low: int) -> int:
-    """An integer in [low, 2**31): larger counts overflow on the device."""
-    try:
-        value = int(text)
-    except ValueError:
-        value = None
-    if value is None or not low <= value < INT_LIMIT:
-        raise argparse.ArgumentTypeError(f"expected an integer in [{low}, 2**31), got {text!r}")
-    return value
-
-
-def _non_negative_int(text: str) -> int:
-    return _integer(text, 0)
-
-
-def _positive_int(text: str) -> int:
-    return _integer(text, 1)
-
-
-def _positive_ints(text: str) -> list[int]:
-    try:
-        return [_positive_int(t) for t in text.split(",")]
-    except argparse.ArgumentTypeError:
-        raise argparse.ArgumentTypeError(f"expected integers in [1, 2**31) separated by commas, got {text!r}") from None
 
 
 # the flags of `fdrl run`, `table` and `grid` that say how to run, not what
@@ -364,6 +240,8 @@ def _main(argv: list[str] | None) -> int:
     if command is None:
         parser.print_help()
         return 2
+    if command != "report" and (why := ft.platform_error()):
+        parser.commands[command].error(why)
     if command == "bench-envs":
         return _bench_envs(args)
     if command == "bench":
@@ -376,7 +254,7 @@ def _main(argv: list[str] | None) -> int:
         name, config, cells, out = _what_to_run(command, args, out)
         if not control["compile_only"]:
             try:
-                _folder(out)  # the default, when no --out was given (an explicit one was checked by argparse)
+                ft.folder(out)  # the default, when no --out was given (an explicit one was checked by argparse)
             except argparse.ArgumentTypeError as err:
                 raise ConfigError("out", str(err)) from None
     except ConfigError as err:
@@ -410,7 +288,8 @@ def _run(prog: str, control: dict, name: str | None, config: Config | None, cell
     a refusal or a failed run is one line."""
     # heavy imports only after the arguments are known to be good
     from envs import TaskUnavailable
-    from experiments.runner import Cell, Interrupted, RunError, compile_groups, run, run_cells
+    from experiments.cells import Cell, Interrupted, RunError
+    from experiments.runner import compile_groups, run, run_cells
 
     kw = dict(progress=not control["no_progress"], force=control["force"], resume=control["resume"],
               checkpoint_every=control["checkpoint_every"], tensorboard=control["tensorboard"],

@@ -23,8 +23,8 @@ import typing
 from pathlib import Path
 from typing import Any
 
-from experiments.args import base_type
-from experiments.runner import Cell, CellSpec
+from fdrl_jax.flags import base_type
+from experiments.cells import Cell, CellSpec
 from fdrl_jax.config import Config, ConfigError, validate
 
 

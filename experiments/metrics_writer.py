@@ -1,6 +1,6 @@
 """One cell's record while its group runs: the metrics log and TensorBoard writer it appends to, the
 returns of the rounds so far (those kept from a resumed run included), and the summary written last.
-The folder's layout is experiments.run_folder's; the loop that feeds the record is experiments.runner's."""
+The folder's layout is experiments.run_folder's; the loop that feeds the record is experiments.group_run's."""
 from __future__ import annotations
 
 import json

@@ -11,7 +11,7 @@ import dataclasses
 import fnmatch
 from pathlib import Path
 
-from experiments.runner import Cell, CellSpec
+from experiments.cells import Cell, CellSpec
 from fdrl_jax.config import Config, ConfigError, validate
 
 PAPER_CSV = Path(__file__).with_name("paper_results.csv")

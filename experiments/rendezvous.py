@@ -7,6 +7,7 @@ coordination service binds only afterwards, turns both cases into an error that 
 from __future__ import annotations
 
 import socket
+import sys
 import time
 
 RETRY_S = 0.2  # between a peer's attempts to reach process 0, which may start later
@@ -20,6 +21,9 @@ def meet(address: str, num_processes: int, process_id: int, timeout_s: float) ->
     """Return once all `num_processes` processes have met at `address` (HOST:PORT), within `timeout_s`."""
     host, _, port = address.rpartition(":")
     deadline = time.monotonic() + timeout_s
+    whom = f"the other {num_processes - 1} process(es)" if process_id == 0 else "process 0"
+    sys.stderr.write(f"process {process_id} of {num_processes}: waiting up to {timeout_s:g} s for {whom} at "
+                     f"{address}\n")
     if process_id == 0:
         _host(int(port), num_processes, deadline, address, timeout_s)
     else:

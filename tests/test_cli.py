@@ -1,4 +1,5 @@
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -120,7 +121,8 @@ def test_tensorboard_without_tensorboardx_exits_2_before_anything_runs(tmp_path,
     assert "fdrl run: error: tensorboard: needs tensorboardX: pip install -e '.[tensorboard]' in the fdrl_jax checkout" in err
     assert not any(tmp_path.iterdir())
     # the library's callers too: before anything is compiled or written
-    from experiments.runner import Cell, RunError, run_cells, run_group
+    from experiments.cells import Cell, RunError
+    from experiments.runner import run_cells, run_group
     from tests.helpers import small_config
 
     cell = Cell("r", small_config(rounds=1, local_steps=2, clients=2))
@@ -224,3 +226,32 @@ def test_sigterm_and_ctrl_c_finish_the_chunk_checkpoint_and_exit(tmp_path, sig, 
 def test_console_script_entry_point_help():
     out = subprocess.run([sys.executable, "-m", "experiments.cli", "run", "--help"], capture_output=True, text=True)
     assert out.returncode == 0 and "--sparse.sparsity" in out.stdout
+
+
+def test_a_flower_runs_flags_parse_as_fdrl_runs_without_the_command_line(capsys):
+    from types import SimpleNamespace
+
+    from experiments.cli import run_config
+    from fdrl_jax.flags import parse_config
+    from fdrl_jax.flower.apps import FlowerRunError, config_of
+
+    flags = ["--task", "cartpole", "--method", "ST+FedKL", "--clients", "3", "--aux.step", "normalized"]
+    assert parse_config(flags) == run_config(flags)
+    assert config_of(SimpleNamespace(run_config={"flags": " ".join(flags)})) == run_config(flags)
+    with pytest.raises(FlowerRunError, match=r"^run config 'flags' \('--clients 0'\): clients: got 0"):
+        config_of(SimpleNamespace(run_config={"flags": "--clients 0"}))
+    with pytest.raises(FlowerRunError, match=r"flags: error: unrecognized arguments: --resume$"):
+        config_of(SimpleNamespace(run_config={"flags": "--resume"}))  # how to run is not a Flower run's flag
+    with pytest.raises(SystemExit) as exit_:
+        parse_config(["--td3.hidden", "wide"])
+    assert exit_.value.code == 2 and capsys.readouterr().err.count("\n") == 1
+
+
+@pytest.mark.parametrize("platforms", ["tpu", "no-such-platform"])
+def test_a_platform_jax_cannot_start_is_one_line(platforms, tmp_path):
+    env = {**os.environ, "JAX_PLATFORMS": platforms}
+    done = subprocess.run([sys.executable, "-m", "experiments.cli", "run", "--rounds", "1", "--out", str(tmp_path)],
+                          env=env, capture_output=True, text=True, timeout=300, cwd=Path(__file__).resolve().parents[1])
+    assert done.returncode == 2 and done.stderr.count("\n") == 1, done.stderr
+    assert done.stderr.startswith(f"fdrl run: error: JAX_PLATFORMS={platforms!r}: JAX cannot start it here (")
+    assert list(tmp_path.iterdir()) == []

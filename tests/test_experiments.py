@@ -6,11 +6,12 @@ import envs
 import numpy as np
 import pytest
 
-from experiments import device_memory, runner
+from experiments import device_memory, group_run, planning, runner
 from experiments.cli import main
 from experiments.grid import load_grid
 from experiments.presets import table_cells
-from experiments.runner import Cell, Interrupted, RunError, run_cells, run_group
+from experiments.cells import Cell, Interrupted, RunError
+from experiments.runner import run_cells, run_group
 from fdrl_jax.config import ConfigError, TD3Config
 from tests.helpers import TINY, TINY_ARGV, small_config
 
@@ -98,8 +99,8 @@ def test_resumed_run_equals_the_uninterrupted_one_exactly(tmp_path, monkeypatch,
     def no_init(*args, **kw):
         raise AssertionError("--resume built an initial state before restoring")
 
-    planned = runner.plan_group
-    monkeypatch.setattr(runner, "plan_group", lambda *a, **kw: with_init(planned(*a, **kw), no_init))
+    planned = planning.plan_group
+    monkeypatch.setattr(planning, "plan_group", lambda *a, **kw: with_init(planned(*a, **kw), no_init))
     resumed = run_group(group, tmp_path / "cut", progress=False, resume=True, checkpoint_every=100)
     for cell, r, f in zip(group, resumed, full):
         assert r["resumed_at_round"] == stop
@@ -189,9 +190,9 @@ def test_checkpoint_managers_are_closed_when_the_run_fails_before_its_first_roun
         def no_memory(*args):
             raise RunError("out of memory")
 
-        planned = runner.plan_group
-        monkeypatch.setattr(runner, "plan_group", lambda *a, **kw: with_init(planned(*a, **kw), no_memory))
-    monkeypatch.setattr(runner, "Checkpoints", Counted)
+        planned = planning.plan_group
+        monkeypatch.setattr(planning, "plan_group", lambda *a, **kw: with_init(planned(*a, **kw), no_memory))
+    monkeypatch.setattr(group_run, "Checkpoints", Counted)
     with pytest.raises(RunError, match="share no round" if fails == "resume" else "out of memory"):
         run_group(group, tmp_path, progress=False, resume=fails == "resume", checkpoint_every=1)
     assert len(made) == 2 and all(ck.closed for ck in made)
@@ -425,26 +426,25 @@ def test_compile_only_compiles_each_group_once_and_writes_nothing(tmp_path, monk
 
 
 def test_a_group_too_large_for_the_device_runs_as_programs_that_fit(tmp_path, monkeypatch, capsys):
-    from experiments import runner
     from fdrl_jax.communication import tree_bytes
 
     cells = [Cell(f"c{i}", small_config(**{**TINY, "seed": i})) for i in range(3)]
-    plan = runner.plan_group(cells, tmp_path / "probe")
+    plan = planning.plan_group(cells, tmp_path / "probe")
     assert plan.state_bytes == tree_bytes(plan.program.init(*plan.program.init_args))  # what init allocates, counted before
     per_cell = plan.state_bytes // 3
-    monkeypatch.setattr(runner, "memory_budget", lambda devices: 2 * per_cell + per_cell // 2)
+    monkeypatch.setattr(planning, "memory_budget", lambda devices: 2 * per_cell + per_cell // 2)
     out = tmp_path / "out"
     summaries, errors = run_cells(cells, out, progress=False)
     assert errors == [] and [s["batched_runs"] for s in summaries] == [4, 4, 2]
     batched = [json.loads((out / c.name / "config.json").read_text())["batched_with"] for c in cells]
     assert batched == [["c0", "c1"], ["c0", "c1"], ["c2"]]
-    monkeypatch.setattr(runner, "memory_budget", lambda devices: None)
+    monkeypatch.setattr(planning, "memory_budget", lambda devices: None)
     for c in cells[:2]:  # split, the same numbers as alone (TINY's program; batched = alone: the grid test)
         run_group([c], tmp_path / "alone", progress=False)
         assert _rows(out / c.name) == _rows(tmp_path / "alone" / c.name)
 
     # a cell that cannot fit alone: one line naming it and what to change, exit 2, nothing written
-    monkeypatch.setattr(runner, "memory_budget", lambda devices: per_cell // 2)
+    monkeypatch.setattr(planning, "memory_budget", lambda devices: per_cell // 2)
     capsys.readouterr()
     big = tmp_path / "big"
     assert main(["run", "--method", "QAvg", "--rounds", "2", "--clients", "2", "--seeds", "2", "--td3.hidden", "8",
@@ -480,12 +480,12 @@ def test_a_round_too_large_for_the_device_stops_before_anything_is_written(tmp_p
     with pytest.raises(Interrupted):
         run_group([cell], tmp_path, progress=False, on_chunk=interrupt)
     before = _tree_bytes(tmp_path / "r")
-    state_bytes = runner.plan_group([cell], tmp_path / "probe").state_bytes
-    monkeypatch.setattr(runner, "memory_budget", lambda devices: None)
+    state_bytes = planning.plan_group([cell], tmp_path / "probe").state_bytes
+    monkeypatch.setattr(planning, "memory_budget", lambda devices: None)
     monkeypatch.setattr(device_memory, "device_memory_limit", lambda: state_bytes + 1)  # the state alone would fit
     made = []
-    planned = runner.plan_group
-    monkeypatch.setattr(runner, "plan_group",
+    planned = planning.plan_group
+    monkeypatch.setattr(planning, "plan_group",
                         lambda *a, **kw: with_init(planned(*a, **kw), lambda *x: made.append(1)))
     with pytest.raises(RunError, match=r"^r: the compiled round needs .* GB of device memory \(.* GB of it round "
                                        r"state for 2 run\(s\) x 2 clients\), more than the .* a device allows; "
@@ -513,8 +513,8 @@ def test_running_out_of_device_memory_mid_run_is_a_clear_error_that_keeps_the_ro
                 raise jax.errors.JaxRuntimeError("RESOURCE_EXHAUSTED: Out of memory while trying to allocate 1 bytes.")
             return self.compiled(state, chunk_start)
 
-    timed = runner.timed_compile
-    monkeypatch.setattr(runner, "timed_compile", lambda lowered: (FailsInRound3(timed(lowered)[0]), 0.0))
+    timed = group_run.timed_compile
+    monkeypatch.setattr(group_run, "timed_compile", lambda lowered: (FailsInRound3(timed(lowered)[0]), 0.0))
     config = small_config(**TINY)
     with pytest.raises(RunError, match=r"^m: the device ran out of memory in round 3 .* the rounds before it are in "
                                        r"metrics.jsonl \(last checkpoint: round 2\)") as err:

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from experiments import bench, bench_envs, cli, rendezvous, runner
+from experiments import bench, bench_envs, cli, planning, rendezvous, runner
 
 BAD = ["abc", "-1", "0", "1e3", "", "nan", "inf", "-inf", str(2**70), "none", "1,2", "0.5", "1"]
 BASE = {"run": [], "table": ["2"], "grid": ["grid.toml"], "report": ["good", "--no-plots"], "bench": [], "bench-envs": []}
@@ -161,7 +161,7 @@ def _invoke(argv: list[str]) -> int | str:
 def test_no_invocation_ends_in_a_traceback_or_changes_a_file(tmp_path, monkeypatch, capsys):
     ws = _workspace(tmp_path)
     monkeypatch.chdir(ws)
-    for target, name in ((runner, "make_env"), (runner, "run_cells"), (runner, "compile_groups"),
+    for target, name in ((planning, "make_env"), (runner, "run_cells"), (runner, "compile_groups"),
                          (bench, "main_bench"), (bench_envs, "main_bench"), (rendezvous, "meet")):
         monkeypatch.setattr(target, name, _accept)
     for var in ("JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID"):
@@ -194,7 +194,7 @@ def test_no_invocation_ends_in_a_traceback_or_changes_a_file(tmp_path, monkeypat
 def test_the_fuzzed_resumes_each_refuse_with_their_own_reason(tmp_path, monkeypatch, capsys):
     ws = _workspace(tmp_path)
     monkeypatch.chdir(ws)
-    monkeypatch.setattr(runner, "make_env", _accept)
+    monkeypatch.setattr(planning, "make_env", _accept)
     before = _hashes(ws)
     reasons = {
         ("--resume",): "--resume needs --name",
@@ -238,7 +238,7 @@ ISSUE_CASES = {  # the cases that the hardening was asked for, each refused in i
 def test_each_case_of_the_hardening_is_refused_in_its_own_line(tmp_path, monkeypatch, capsys):
     ws = _workspace(tmp_path)
     monkeypatch.chdir(ws)
-    monkeypatch.setattr(runner, "make_env", _accept)
+    monkeypatch.setattr(planning, "make_env", _accept)
     before = _hashes(ws)
     for argv, reason in ISSUE_CASES.items():
         assert _invoke(list(argv)) == 2, argv

@@ -10,7 +10,8 @@ import envs
 from envs.mujoco import HOST_UP_TO, SPECS, brax_env, default_backend, make_mujoco_task
 from envs.mujoco_host import host_env, host_model
 from experiments.cli import main, run_config
-from experiments.runner import Cell, Interrupted, RunError, run_group
+from experiments.cells import Cell, Interrupted, RunError
+from experiments.runner import run_group
 from tests.helpers import PHYSICS, ROLLOUT_STEPS, rollout_actions, short_episodes, task_rollout
 
 FAST = "halfcheetah"  # the task whose MJX program test_mujoco.py's per-client physics test compiles too

@@ -54,5 +54,6 @@ def test_fdrl_run_without_its_coordinator_says_so_in_one_line(capsys):
     assert main(["run", "--rounds", "1", "--coordinator", f"localhost:{port}", "--num-processes", "2",
                  "--process-id", "1", "--coordinator-timeout", "1"]) == 2
     err = capsys.readouterr().err
-    assert err == (f"fdrl run: error: coordinator: process 0 did not answer at localhost:{port} within 1 s; start it "
+    assert err == (f"process 1 of 2: waiting up to 1 s for process 0 at localhost:{port}\n"  # said once, first
+                   f"fdrl run: error: coordinator: process 0 did not answer at localhost:{port} within 1 s; start it "
                    "(--process-id 0) with the same --coordinator and --num-processes, or check the address\n")

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from experiments.cli import main
-from experiments.runner import Cell, run_group
+from experiments.cells import Cell
+from experiments.runner import run_group
 from tests.helpers import TINY, TINY_ARGV, small_config
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -119,8 +120,9 @@ def test_two_processes_over_loopback_equal_one_process(tmp_path):
 RESUME_SHARDED = """
 import json, sys
 import jax
-from experiments import runner
-from experiments.runner import Cell, Interrupted, run_group
+from experiments import restore
+from experiments.cells import Cell, Interrupted
+from experiments.runner import run_group
 from tests.helpers import TINY, small_config
 
 out = sys.argv[1]
@@ -136,14 +138,14 @@ try:
     run_group(group, out + "/cut", progress=False, on_chunk=interrupt, devices=2)
 except Interrupted:
     pass
-placed, restore = [], runner.restore_runs
+placed, restore_runs = [], restore.restore_runs
 
 def spy(*args, **kw):
-    state = restore(*args, **kw)
+    state = restore_runs(*args, **kw)
     placed.extend({len(x.sharding.device_set) for x in jax.tree.leaves(state)})
     return state
 
-runner.restore_runs = spy
+restore.restore_runs = spy
 resumed = run_group(group, out + "/cut", progress=False, resume=True, devices=2)
 rows = lambda cell, run: open(f"{out}/{run}/{cell}/metrics.jsonl").read()
 print(json.dumps({"equal": [rows(c, "cut") == rows(c, "full") for c in "ab"], "devices": sorted(set(placed)),

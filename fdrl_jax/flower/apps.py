@@ -24,6 +24,7 @@ from flwr.clientapp import ClientApp
 from flwr.serverapp import Grid, ServerApp
 
 from fdrl_jax.config import Config, ConfigError, local_steps
+from fdrl_jax.flags import parse_config
 
 client_app = ClientApp()
 server_app = ServerApp()
@@ -37,13 +38,11 @@ class FlowerRunError(RuntimeError):
 
 def config_of(context: Context) -> Config:
     """The validated Config of the run config's `flags`; FlowerRunError naming the bad flag."""
-    from experiments.cli import run_config
-
     flags = str(context.run_config.get("flags", ""))
     err = io.StringIO()
     try:
         with contextlib.redirect_stderr(err):
-            return run_config(shlex.split(flags))
+            return parse_config(shlex.split(flags), prog="flags")
     except SystemExit:
         raise FlowerRunError(f"run config 'flags' ({flags!r}): {err.getvalue().strip()}") from None
     except ConfigError as error:

@@ -1,4 +1,5 @@
-"""Command-line flags generated from the config dataclasses, with one-line errors.
+"""Command-line flags generated from the config dataclasses, with one-line errors: the flags of `fdrl run`
+(experiments.cli) and of a Flower run's `flags` (fdrl_jax.flower), which both parse a Config with them.
 
 Nested sections become dotted flags (`--td3.batch-size`, `--sparse.sparsity`); booleans get
 `--x/--no-x`; `T | None` fields accept `none`. Every error is a single line naming the flag and what
@@ -77,3 +78,14 @@ def build_dataclass(cls: type, values: dict[str, Any], prefix: str = "") -> Any:
         elif dest in values:
             kwargs[f.name] = values[dest]
     return cls(**kwargs)
+
+
+def parse_config(argv: list[str], prog: str = "flags") -> Any:
+    """The validated Config of a run's config flags (those of `fdrl run` that say what to run, not how):
+    one line and SystemExit(2) for an unknown flag or a value of the wrong type, ConfigError for a value
+    outside what is allowed."""
+    from fdrl_jax.config import Config, validate
+
+    parser = OneLineParser(prog=prog)
+    add_dataclass_flags(parser, Config)
+    return validate(build_dataclass(Config, vars(parser.parse_args(argv))))
