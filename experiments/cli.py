@@ -240,8 +240,8 @@ def _main(argv: list[str] | None) -> int:
     if command is None:
         parser.print_help()
         return 2
-    if command != "report" and (why := ft.platform_error()):
-        parser.commands[command].error(why)
+    if command in ("bench", "bench-envs") and (why := ft.platform_error()):
+        parser.commands[command].error(f"JAX_PLATFORMS: {why}")
     if command == "bench-envs":
         return _bench_envs(args)
     if command == "bench":
@@ -297,6 +297,8 @@ def _run(prog: str, control: dict, name: str | None, config: Config | None, cell
     try:
         _distributed(control["coordinator"], control["num_processes"], control["process_id"],
                      control["coordinator_timeout"])
+        if why := ft.platform_error():
+            raise ConfigError("JAX_PLATFORMS", why)
         if control["compile_only"]:
             _, errors = compile_groups(cells or [Cell(name or "run", config)], control["devices"])
             return max((e.code for e in errors), default=0)

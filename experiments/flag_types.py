@@ -141,7 +141,8 @@ def positive_ints(text: str) -> list[int]:
 
 def platform_error() -> str | None:
     """Why JAX cannot start the platforms that JAX_PLATFORMS names (an unknown name, a plugin that is not
-    installed, no such device here), in one line; None when it is unset or they start."""
+    installed, no such device here), in one line; None when it is unset or they start. It starts JAX's
+    backend: a multi-process run asks only after jax.distributed.initialize."""
     named = os.environ.get("JAX_PLATFORMS", "").strip()
     if not named:
         return None
@@ -152,6 +153,6 @@ def platform_error() -> str | None:
     except Exception as err:  # RuntimeError for most; an AssertionError where no backend came up at all
         why = str(err).strip().splitlines()[0].split(" (set JAX_PLATFORMS")[0] if str(err).strip() else \
             type(err).__name__
-        return (f"JAX_PLATFORMS={named!r}: JAX cannot start it here ({why[:200]}); unset JAX_PLATFORMS to use "
+        return (f"{named!r} names a platform JAX cannot start here ({why[:200]}); unset JAX_PLATFORMS to use "
                 "what this machine has, or install the platform's JAX plugin")
     return None

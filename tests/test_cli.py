@@ -253,5 +253,6 @@ def test_a_platform_jax_cannot_start_is_one_line(platforms, tmp_path):
     done = subprocess.run([sys.executable, "-m", "experiments.cli", "run", "--rounds", "1", "--out", str(tmp_path)],
                           env=env, capture_output=True, text=True, timeout=300, cwd=Path(__file__).resolve().parents[1])
     assert done.returncode == 2 and done.stderr.count("\n") == 1, done.stderr
-    assert done.stderr.startswith(f"fdrl run: error: JAX_PLATFORMS={platforms!r}: JAX cannot start it here (")
+    assert done.stderr.startswith(f"fdrl run: error: JAX_PLATFORMS: {platforms!r} names a platform JAX cannot "
+                                  "start here (")
     assert list(tmp_path.iterdir()) == []
