@@ -16,7 +16,7 @@ NORM_FLOOR = 1e-6  # guards the normalized step's divisor only where theta-hat's
 
 def aux_actor_step(td3: TD3, aux_variables: dict, actor_variables: dict, batch: Batch, scale=None) -> dict:
     """theta-bar_mu = theta_mu + alpha_aux * scale * grad_theta_mu L_a, L_a = mean_D0 theta-hat(phi(s), s, a)
-    (Eq. 5), divided by mean_D0 |theta-hat| (a constant) under `--aux.step normalized`.
+    (Eq. 5), divided by mean_D0 |theta-hat| (a constant for the step in theta) under `--aux.step normalized`.
 
     `scale`: params-shaped per-weight factors (`adam_scale`, for `--aux.step adam`), or None.
     Differentiable in `aux_variables` (this is what the meta-gradient flows through)."""
