@@ -4,10 +4,11 @@
 # PART: bench TASK... (Ours+QAvg's client-updates/s at K = 5, 5 x 5 seeds and 500 on both engines; the
 # pieces of a step at K = 5 on MuJoCo C for halfcheetah; a gym:ID task at K = 5 on its host path) or curve LIMIT (halfcheetah, psi = 0, QAvg and
 # Ours+QAvg side by side on the paper's schedule, 5 clients x 100 rounds x 10,000 steps, resumed from
-# runs/curve where an earlier call left it). Each step has its own limit (timeout's SIGTERM lets a run
+# runs/curve where an earlier call left it) or profile TASK... (where the env piece's time goes on MuJoCo C at
+# K = 5 and 500: benchmarks/profile_env.py's rows and a jax.profiler trace per K). Each step has its own limit (timeout's SIGTERM lets a run
 # finish its round and checkpoint). SMALL=1 shrinks every size, to check the script on a CPU.
 set -uo pipefail
-part=${1:?part: bench TASK... or curve LIMIT}
+part=${1:?part: bench TASK..., curve LIMIT or profile TASK...}
 shift
 out=${OUT:-bench-out}
 mkdir -p "$out"
@@ -68,5 +69,12 @@ case $part in
         -exec cp {} "$out/curve/$(basename "$run")/" \;
     done
     ;;
-  *) echo "part: got $part; allowed: bench TASK..., curve LIMIT"; exit 2 ;;
+  profile)
+    for task in "$@"; do
+      echo "== profile $task (limit ${LIMIT_PROFILE:-240} s)"
+      timeout -k 10 "${LIMIT_PROFILE:-240}" ${PYTHON:-python3} benchmarks/profile_env.py --task "$task" \
+        --batches "$k1,$k2" --steps "$steps" --trace "$out/traces" --out "$out/profile-$task.json" 2>&1 | quiet
+    done
+    ;;
+  *) echo "part: got $part; allowed: bench TASK..., curve LIMIT, profile TASK..."; exit 2 ;;
 esac
