@@ -88,7 +88,8 @@ def group_cells(cells: list[Cell]) -> list[list[Cell]]:
     return list(groups.values())
 
 
-def check_controls(force: bool, resume: bool, tensorboard: bool) -> None:  # before anything is compiled or written
+def check_controls(force: bool, resume: bool, tensorboard: bool) -> None:
+    """Conflicting or unavailable run controls, refused before anything is compiled or written."""
     if force and resume:
         raise RunError("force and resume: choose one (force starts the cells over, resume continues them)")
     if tensorboard and (why := tensorboard_missing()):

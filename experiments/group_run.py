@@ -43,13 +43,14 @@ def run_group(group: list[Cell], out_root: str | Path, *, force: bool = False, r
     KeyboardInterrupt raised there is handled as Ctrl-C is (tests use it to interrupt at a given round)."""
     check_controls(force, resume, tensorboard)
     return run_planned_group(group, out_root, force=force, resume=resume, checkpoint_every=checkpoint_every,
-                      progress=progress, tensorboard=tensorboard, console=console or Console(), on_chunk=on_chunk,
-                      devices=devices)
+                             progress=progress, tensorboard=tensorboard, console=console or Console(),
+                             on_chunk=on_chunk, devices=devices)
 
 
 def run_planned_group(group: list[Cell], out_root: str | Path, *, force: bool, resume: bool, checkpoint_every: int,
-               progress: bool, tensorboard: bool, console: Console, on_chunk: Callable[[int], None] | None = None,
-               plan: Plan | None = None, compiled: Future | None = None, devices: int | None = None) -> list[dict]:
+                      progress: bool, tensorboard: bool, console: Console,
+                      on_chunk: Callable[[int], None] | None = None, plan: Plan | None = None,
+                      compiled: Future | None = None, devices: int | None = None) -> list[dict]:
     """`run_group` once its controls are checked. `plan`/`compiled`: the group's plan and a future of its
     `timed_compile`, when made ahead (run_cells)."""
     if plan is None:
@@ -158,7 +159,8 @@ def _start(plan: Plan, compiled: Any, group: list[Cell], opened: contextlib.Exit
         if primary:
             f.path.mkdir(parents=True, exist_ok=True)
             f.summary_path.unlink(missing_ok=True)  # a forced or resumed cell is unfinished until its new summary
-            f.write_json("config.json", run_meta(c, plan.program.strategy, first.agent, first.buffer, group, plan.program.env))
+            f.write_json("config.json", run_meta(c, plan.program.strategy, first.agent, first.buffer, group,
+                                                 plan.program.env))
         records.append(opened.enter_context(CellRecord(f, c.config.seeds, start, primary, tensorboard)))
     console = console if primary else Console(quiet=True)
     return _Session(plan, compiled, state, start, records, checkpoints, open_checkpoints, console, start)
