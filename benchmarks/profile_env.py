@@ -27,25 +27,13 @@ import numpy as np
 
 from envs import make_env
 from envs.mujoco_host import HostPhysics, host_env, host_model
-from experiments.bench_pieces import piece_loop
-from experiments.timing import median_spread, timed_calls
+from experiments.bench_pieces import loop_seconds
 from fdrl_jax.config import EnvConfig
 
 
 def _loop_ms(step, carry, clients: int, steps: int, repeats: int, trace: Path | None = None) -> float:
     """Median ms of one iteration of `step` over `clients` clients, looped `steps` times per call."""
-    compiled, batched = piece_loop(step, carry, clients, steps)
-
-    def call():  # the donated carry is threaded from call to call
-        nonlocal batched
-        batched = compiled(batched)
-        return batched
-
-    ms = 1e3 * median_spread(timed_calls(call, repeats))[0] / steps
-    if trace is not None:
-        with jax.profiler.trace(str(trace)):
-            jax.block_until_ready(call())
-    return ms
+    return 1e3 * loop_seconds(step, carry, clients, steps, repeats, None if trace is None else str(trace))
 
 
 def env_ms(task: str, clients: int, steps: int, repeats: int, trace: Path | None) -> float:

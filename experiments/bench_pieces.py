@@ -28,8 +28,9 @@ def piece_loop(step, carry, clients: int, iters: int):
     return loop.lower(batched).compile(), batched
 
 
-def _time(step, carry, clients: int, iters: int, repeats: int) -> float:
-    """Median seconds of one iteration of `step` over `clients` clients."""
+def loop_seconds(step, carry, clients: int, iters: int, repeats: int, trace: str | None = None) -> float:
+    """Median seconds of one iteration of `step` over `clients` clients; `trace`: a folder for a
+    jax.profiler trace of one more call."""
     compiled, batched = piece_loop(step, carry, clients, iters)
 
     def call():  # the donated carry is threaded from call to call
@@ -37,7 +38,11 @@ def _time(step, carry, clients: int, iters: int, repeats: int) -> float:
         batched = compiled(batched)
         return batched
 
-    return median_spread(timed_calls(call, repeats))[0] / iters
+    seconds = median_spread(timed_calls(call, repeats))[0] / iters
+    if trace is not None:
+        with jax.profiler.trace(trace):
+            jax.block_until_ready(call())
+    return seconds
 
 
 def profile_pieces(config: Config, env: DynamicEnv, clients: int, iters: int = 20, repeats: int = 3,
@@ -47,7 +52,7 @@ def profile_pieces(config: Config, env: DynamicEnv, clients: int, iters: int = 2
     cost = update_cost(config, env) if cost is None else cost
     rows = {}
     for name, (step, carry, weight) in update_pieces(config, env).items():
-        seconds = _time(step, carry, clients, iters, repeats)
+        seconds = loop_seconds(step, carry, clients, iters, repeats)
         piece = cost["pieces"][name]
         rows[name] = {"weight": weight, "s_per_call": seconds, "weighted_s": weight * seconds,
                       "compulsory_GB_s": clients * piece["bytes"] / seconds / 1e9,
