@@ -7,9 +7,9 @@
 #             drop/grow, with the mean over holders, with a tenth of AM's step size, with the literal L1
 #             and with the auxiliary model aggregated; 5 clients x 2 seeds, DROUNDS rounds; every
 #             diagnostic on (nine processes: a part for several calls)
-#   screen    the step AM takes, on halfcheetah and hopper: Ours+QAvg with the normalized step at alpha =
-#             the learning rate and a tenth of it, hopper's QAvg and Ours+QAvg with the default raw step
-#             beside them; 5 clients x 2 seeds, DROUNDS rounds, every diagnostic on
+#   screen    the step AM takes: Ours+QAvg with the normalized step at a tenth of the learning rate on
+#             halfcheetah and hopper, at the learning rate on halfcheetah, and hopper's QAvg beside them
+#             (halfcheetah's QAvg is diagnose's); 5 clients x 2 seeds, DROUNDS rounds, every diagnostic on
 #   ablate    the Pendulum and CartPole grids of RESULTS.md (experiments/grids/ablate*.toml: QAvg, ST+,
 #             AM+ and Ours+QAvg, 10 seeds), one process per cell, then `fdrl report` of each grid
 #   verdict   TASK: QAvg, ST+QAvg, AM+QAvg, Ours+QAvg on the paper's setting (5 clients x 5 seeds,
@@ -72,16 +72,16 @@ case $part in
     wait
     ;;
   screen)
-    export XLA_PYTHON_CLIENT_MEM_FRACTION=0.14  # six processes on one card
+    export XLA_PYTHON_CLIENT_MEM_FRACTION=0.2  # four processes on one card
     d=(--diagnose-returns)
     for task in halfcheetah hopper; do
-      one Ours+QAvg-normalized "$seeds" "$drounds" --method Ours+QAvg --aux.step normalized "${d[@]}" &
       one Ours+QAvg-normalized-tenth "$seeds" "$drounds" --method Ours+QAvg --aux.step normalized \
         --aux.step-size 3e-5 "${d[@]}" &
     done
+    task=halfcheetah
+    one Ours+QAvg-normalized "$seeds" "$drounds" --method Ours+QAvg --aux.step normalized "${d[@]}" &
     task=hopper
     one QAvg "$seeds" "$drounds" --method QAvg "${d[@]}" &
-    one Ours+QAvg "$seeds" "$drounds" --method Ours+QAvg "${d[@]}" &
     wait
     ;;
   ablate)

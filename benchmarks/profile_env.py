@@ -1,16 +1,19 @@
 """Where the env piece's time goes on MuJoCo C (`--env.backend mujoco`), per batch of K environments:
 
-- `env`: the env piece as `fdrl bench --pieces` times it (DynamicEnv.step of every client, looped in one
-  jitted call with its carry donated);
+- `env`: the env piece as `fdrl bench --pieces` times it (DynamicEnv.step of every client, sharing one
+  reset conditional as the round's clients do, looped in one jitted call with its carry donated), and
+  `reset_every_step` the same with every client resetting at every step (selected where done);
 - `callback`: a `jax.pure_callback` of the pipeline's shapes and vmap method whose host function only
   makes its outputs: the transfers both ways and the callback's own latency, no physics;
+- `callback_packed`: the same with one packed uint32 buffer each way instead of four arrays;
 - `physics`: HostPhysics.step called from NumPy on K slots (MuJoCo C and the thread pool, no JAX), and
   `physics_1_thread` the same on one thread;
 - `rest`: env - callback - physics, Brax's task code around the call and the kernels between.
 
 All in ms per env step of the whole batch (medians of --repeats calls). `--trace DIR` also writes a
-`jax.profiler` trace of the env loop (open it in TensorBoard's profile plugin or Perfetto). One row per K
-on the console; `--out FILE` writes them as JSON.
+`jax.profiler` trace of the env loop (open it in TensorBoard's profile plugin or Perfetto) and prints its
+busiest lines (host threads, device streams) with their top events per step. One row per K on the
+console; `--out FILE` writes them as JSON.
 
     python benchmarks/profile_env.py --task halfcheetah --batches 5,500 --steps 200 --trace traces/
 """
@@ -27,8 +30,9 @@ import numpy as np
 
 from envs import make_env
 from envs.mujoco_host import HostPhysics, host_env, host_model
-from experiments.bench_pieces import loop_seconds
+from experiments.bench_pieces import loop_seconds, trace_lines
 from fdrl_jax.config import EnvConfig
+from fdrl_jax.sharding import CLIENTS
 
 
 def _loop_ms(step, carry, clients: int, steps: int, repeats: int, trace: Path | None = None) -> float:
@@ -36,11 +40,15 @@ def _loop_ms(step, carry, clients: int, steps: int, repeats: int, trace: Path | 
     return 1e3 * loop_seconds(step, carry, clients, steps, repeats, None if trace is None else str(trace))
 
 
-def env_ms(task: str, clients: int, steps: int, repeats: int, trace: Path | None) -> float:
+def env_ms(task: str, clients: int, steps: int, repeats: int, trace: Path | None = None,
+           shared_reset: bool = True) -> float:
+    """The env piece: every client's DynamicEnv.step, sharing one reset conditional as the round's clients
+    do, or (`shared_reset=False`) each resetting at every step, selected where done."""
     env = make_env(task, EnvConfig(backend="mujoco"), clients)
     key = jax.random.key(0)
     centre = env.sample_centre(key)
-    step = lambda s: env.step(key, s, jnp.zeros(env.act_dim), centre)[0]
+    axis = CLIENTS if shared_reset else None
+    step = lambda s: env.step(key, s, jnp.zeros(env.act_dim), centre, reset_axis=axis)[0]
     return _loop_ms(step, env.reset(key, centre), clients, steps, repeats, trace)
 
 
@@ -64,6 +72,29 @@ def callback_ms(physics: HostPhysics, act_dim: int, clients: int, steps: int, re
     return _loop_ms(step, carry, clients, steps, repeats)
 
 
+def callback_packed_ms(physics: HostPhysics, act_dim: int, clients: int, steps: int, repeats: int) -> float:
+    """`callback_ms` with one buffer each way: the inputs and the outputs bitcast to uint32 and packed, so
+    that a device transfers one array each way instead of four (what a packed pipeline would cost)."""
+    m = physics.model
+    n_bits, size = 2 * physics.nstate, 2 * physics.nstate + m.nq + m.nv + m.nsensordata
+    shape = jax.ShapeDtypeStruct((size,), jnp.uint32)
+    as_bits = lambda x: jax.lax.bitcast_convert_type(jnp.asarray(x, jnp.float32), jnp.uint32)
+
+    def host(packed):
+        out = np.zeros(np.shape(packed)[:-1] + (size,), np.uint32)
+        out[..., :n_bits] = packed[..., :n_bits]
+        return out
+
+    def step(carry):
+        bits, ctrl = carry
+        packed = jnp.concatenate([bits, as_bits(ctrl), as_bits(jnp.ones(2))])
+        out = jax.pure_callback(host, shape, packed, vmap_method="broadcast_all")
+        return out[:n_bits], ctrl + jax.lax.bitcast_convert_type(out[n_bits], jnp.float32)
+
+    carry = (jnp.zeros((n_bits,), jnp.uint32), jnp.zeros((act_dim,), jnp.float32))
+    return _loop_ms(step, carry, clients, steps, repeats)
+
+
 def physics_ms(physics: HostPhysics, clients: int, steps: int, repeats: int) -> float:
     """HostPhysics.step from NumPy: MuJoCo C stepping every slot, through the thread pool where it is used."""
     m = physics.model
@@ -83,12 +114,27 @@ def profile(task: str, clients: int, steps: int, repeats: int, trace: Path | Non
     env, _ = host_env(task)
     row = {"task": task, "K": clients, "device": jax.devices()[0].device_kind,
            "env_ms": env_ms(task, clients, steps, repeats, trace)}
+    row["reset_every_step_ms"] = env_ms(task, clients, steps, repeats, shared_reset=False)
     many, one = (HostPhysics(host_model(task), env._n_frames, threads) for threads in (None, 1))
     row["callback_ms"] = callback_ms(many, env.action_size, clients, steps, repeats)
+    row["callback_packed_ms"] = callback_packed_ms(many, env.action_size, clients, steps, repeats)
     row["physics_ms"] = physics_ms(many, clients, steps, repeats)
     row["physics_1_thread_ms"] = physics_ms(one, clients, steps, repeats)
     row["rest_ms"] = row["env_ms"] - row["callback_ms"] - row["physics_ms"]
+    if trace is not None:
+        row["trace"] = trace_lines(str(trace), steps, top=15, device_only=False)
     return row
+
+
+def show_trace(lines: dict, share: float = 0.05, rows: int = 8) -> None:
+    """The trace's lines that hold at least `share` of the busiest one's time, and their top events."""
+    busiest = max((v["ms_per_iter"] for v in lines.values()), default=0.0)
+    for line, v in lines.items():
+        if v["ms_per_iter"] < share * busiest:
+            continue
+        print(f"  -- {line}: {v['ms_per_iter']:.3f} ms, {v['events_per_iter']:.1f} events per step")
+        for name, ms, n in v["top"][:rows]:
+            print(f"     {ms:8.3f} ms  x{n:<5.1f} {name[:110]}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -108,7 +154,10 @@ def main(argv: list[str] | None = None) -> int:
         r = rows[-1]
         print(f"{r['task']} K={k} on {r['device']}: env {r['env_ms']:.3f} ms/step = callback {r['callback_ms']:.3f}"
               f" + physics {r['physics_ms']:.3f} (1 thread {r['physics_1_thread_ms']:.3f}) + rest "
-              f"{r['rest_ms']:.3f}", flush=True)
+              f"{r['rest_ms']:.3f}; every client resetting at every step: {r['reset_every_step_ms']:.3f}; callback "
+              f"with one packed buffer each way: {r['callback_packed_ms']:.3f}", flush=True)
+        if "trace" in r:
+            show_trace(r["trace"])
         if args.out is not None:
             args.out.write_text(json.dumps(rows, indent=1))
     return 0

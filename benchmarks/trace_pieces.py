@@ -11,8 +11,6 @@ host threads' ops are listed instead.
 from __future__ import annotations
 
 import argparse
-import collections
-import glob
 import json
 import tempfile
 import time
@@ -21,7 +19,7 @@ import jax
 import jax.numpy as jnp
 
 import envs
-from experiments.bench_pieces import piece_loop
+from experiments.bench_pieces import piece_loop, trace_lines
 from experiments.roofline import update_pieces
 from experiments.timing import median_spread, timed_calls
 from fdrl_jax.config import Config, validate
@@ -53,23 +51,7 @@ def kernel_table(compiled, arg, iters: int) -> tuple[float, dict]:
     folder = tempfile.mkdtemp()
     with jax.profiler.trace(folder):
         jax.block_until_ready(compiled(arg))
-    data = jax.profiler.ProfileData.from_file(glob.glob(f"{folder}/**/*.xplane.pb", recursive=True)[0])
-    on_gpu = jax.default_backend() == "gpu"
-    lines = {}
-    for plane in data.planes:
-        if on_gpu and "gpu" not in plane.name.lower():
-            continue
-        for line in plane.lines:
-            agg = collections.defaultdict(lambda: [0, 0])
-            for ev in line.events:
-                agg[ev.name][0] += ev.duration_ns
-                agg[ev.name][1] += 1
-            if agg:
-                top = sorted(agg.items(), key=lambda kv: -kv[1][0])[:40]
-                lines[f"{plane.name} | {line.name}"] = {
-                    "ms_per_iter": sum(v[0] for v in agg.values()) / 1e6 / iters,
-                    "events_per_iter": sum(v[1] for v in agg.values()) / iters,
-                    "top": [(name[:160], ns / 1e6 / iters, n / iters) for name, (ns, n) in top]}
+    lines = trace_lines(folder, iters)
     return wall, lines
 
 

@@ -11,11 +11,15 @@ both is bound by something else (launches, latency, the solver's while loops).
 """
 from __future__ import annotations
 
+import collections
+import glob
+
 import jax
 import jax.numpy as jnp
 
 from envs.dynamic import DynamicEnv
 from fdrl_jax.config import Config
+from fdrl_jax.sharding import CLIENTS
 from experiments.roofline import update_cost, update_pieces
 from experiments.timing import median_spread, timed_calls
 
@@ -24,7 +28,8 @@ def piece_loop(step, carry, clients: int, iters: int):
     """(compiled loop, its carry): `step` vmapped over `clients` copies of `carry`, run `iters` times in
     one jitted call with the carry donated, as the round runs it."""
     batched = jax.tree.map(lambda x: jnp.broadcast_to(x, (clients, *x.shape)).copy(), carry)
-    loop = jax.jit(lambda c: jax.lax.fori_loop(0, iters, lambda _, c: jax.vmap(step)(c), c), donate_argnums=0)
+    vmapped = jax.vmap(step, axis_name=CLIENTS)  # named as the round names it (the env's shared reset)
+    loop = jax.jit(lambda c: jax.lax.fori_loop(0, iters, lambda _, c: vmapped(c), c), donate_argnums=0)
     return loop.lower(batched).compile(), batched
 
 
@@ -43,6 +48,47 @@ def loop_seconds(step, carry, clients: int, iters: int, repeats: int, trace: str
         with jax.profiler.trace(trace):
             jax.block_until_ready(call())
     return seconds
+
+
+def _self_times(events):
+    """(name, its own ns) per event of one trace line: its duration less that of the events nested in it
+    (a host thread's Python frames nest; a device stream's kernels do not), so the times add up."""
+    events = sorted(events, key=lambda e: (e.start_ns, -e.duration_ns))
+    own, open_ = [e.duration_ns for e in events], []  # open_: indices of the enclosing events
+    for i, ev in enumerate(events):
+        while open_ and events[open_[-1]].end_ns <= ev.start_ns:
+            open_.pop()
+        if open_:
+            own[open_[-1]] -= ev.duration_ns
+        open_.append(i)
+    return [(ev.name, ns) for ev, ns in zip(events, own)]
+
+
+def trace_lines(folder: str, iters: int, top: int = 40, device_only: bool | None = None) -> dict:
+    """Per line of the jax.profiler trace in `folder` (a host thread or a device stream): its busy ms and
+    events per iteration of a loop of `iters`, and its `top` events by their own time (name, ms, count per
+    iteration). `device_only` (default: on a GPU) reads the device's planes alone."""
+    path = glob.glob(f"{folder}/**/*.xplane.pb", recursive=True)[0]
+    data = jax.profiler.ProfileData.from_file(path)
+    device_only = jax.default_backend() == "gpu" if device_only is None else device_only
+    lines = {}
+    for plane in data.planes:
+        if device_only and "gpu" not in plane.name.lower():
+            continue
+        for line in plane.lines:
+            agg = collections.defaultdict(lambda: [0, 0])
+            for name, self_ns in _self_times(line.events):
+                if "profiler.py" in name:  # the trace's own start and stop
+                    continue
+                agg[name][0] += self_ns
+                agg[name][1] += 1
+            if agg:
+                ranked = sorted(agg.items(), key=lambda kv: -kv[1][0])[:top]
+                lines[f"{plane.name} | {line.name}"] = {
+                    "ms_per_iter": sum(v[0] for v in agg.values()) / 1e6 / iters,
+                    "events_per_iter": sum(v[1] for v in agg.values()) / iters,
+                    "top": [(name[:160], ns / 1e6 / iters, n / iters) for name, (ns, n) in ranked]}
+    return lines
 
 
 def profile_pieces(config: Config, env: DynamicEnv, clients: int, iters: int = 20, repeats: int = 3,

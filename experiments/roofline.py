@@ -34,6 +34,7 @@ from fdrl_jax.auxiliary import update_aux
 from fdrl_jax.client import drop_grow_agent
 from fdrl_jax.config import Config
 from fdrl_jax.replay import Batch
+from fdrl_jax.sharding import CLIENTS
 from fdrl_jax.td3 import init_agent, make_td3_for, update_actor, update_critic, update_targets
 
 # device_kind fragment -> (dense TF32 tensor-core FLOP/s, memory bandwidth B/s), vendor datasheets (SXM)
@@ -60,9 +61,15 @@ def _nbytes(var) -> int:
     return int(np.prod(aval.shape, dtype=np.int64)) * itemsize
 
 
+def _one_client(fn):
+    """`fn` of one client's arguments, inside a clients vmap of one (the env piece's shared reset names it)."""
+    lead = lambda x: x[None]
+    return lambda *args: jax.tree.map(lambda x: x[0], jax.vmap(fn, axis_name=CLIENTS)(*jax.tree.map(lead, args)))
+
+
 def traffic(fn, *args) -> int:
     """Compulsory bytes of `fn(*args)`: inputs read by some operation, plus outputs not passed through."""
-    jaxpr = jax.make_jaxpr(fn)(*args).jaxpr
+    jaxpr = jax.make_jaxpr(fn, axis_env=[(CLIENTS, 1)])(*args).jaxpr
     read = {id(v): v for eqn in jaxpr.eqns for v in eqn.invars if isinstance(v, jax_core.Var)}
     inputs = {id(v) for v in (*jaxpr.invars, *jaxpr.constvars)}
     written = {id(v): v for v in jaxpr.outvars if isinstance(v, jax_core.Var) and id(v) not in inputs}
@@ -71,7 +78,7 @@ def traffic(fn, *args) -> int:
 
 def _cost(fn, *args) -> dict[str, float]:
     # donated, as in the round: state that a piece leaves alone is not copied, so not counted as traffic
-    analysis = jax.jit(fn, donate_argnums=tuple(range(len(args)))).lower(*args).compile().cost_analysis()
+    analysis = jax.jit(_one_client(fn), donate_argnums=tuple(range(len(args)))).lower(*args).compile().cost_analysis()
     if isinstance(analysis, (list, tuple)):  # older jax: one dict per computation
         analysis = analysis[0]
     return {"flops": float(analysis.get("flops", 0.0)), "bytes": float(traffic(fn, *args)),
@@ -102,7 +109,8 @@ def update_pieces(config: Config, env: DynamicEnv) -> dict[str, tuple]:
         return lambda carry: (update(*carry), carry[1])
 
     pieces = {
-        "env": (lambda s: env.step(key, s, jnp.zeros(env.act_dim), centre)[0], state, 1.0),
+        # the round's env step: clients reset together, on steps where any is done (DynamicEnv.step)
+        "env": (lambda s: env.step(key, s, jnp.zeros(env.act_dim), centre, reset_axis=CLIENTS)[0], state, 1.0),
         "act": (act, (agent, state.obs), 1.0),
         "critic": (learner(lambda a, bt: update_critic(td3, a, bt, key)[0]), (agent, batch), 1.0),
         "actor": (learner(lambda a, bt: update_actor(td3, a, bt)[0]), (agent, batch), delay),

@@ -391,6 +391,19 @@ def test_traffic_counts_inputs_read_and_outputs_written_once():
     assert traffic(lambda x, y, u: (x, y), x, y, unused) == 0
 
 
+def test_trace_self_times_subtract_nested_events():
+    from types import SimpleNamespace as Ev
+
+    from experiments.bench_pieces import _self_times
+
+    ev = lambda name, start, dur: Ev(name=name, start_ns=start, duration_ns=dur, end_ns=start + dur)
+    # outer [0, 100) holds a [10, 40) (which holds b [15, 25)) and c [50, 60); d [100, 130) follows outer
+    events = [ev("c", 50, 10), ev("outer", 0, 100), ev("b", 15, 10), ev("a", 10, 30), ev("d", 100, 30)]
+    own = dict(_self_times(events))
+    assert own == {"outer": 100 - 30 - 10, "a": 30 - 10, "b": 10, "c": 10, "d": 30}
+    assert sum(own.values()) == 130  # the line's busy time, each ns counted once
+
+
 def test_bench_peer_missing_is_a_clear_error(capsys, monkeypatch):
     import builtins
 
