@@ -67,13 +67,6 @@ def _drop_stray_callbacks() -> None:
     sys.unraisablehook = hook
 
 
-def saved_rounds(folder: str | Path) -> list[int]:
-    """The rounds of the checkpoints in `folder` (orbax's step folders), read without opening a manager,
-    which would create the folder."""
-    folder = Path(folder)
-    return sorted(int(p.name) for p in folder.iterdir() if p.is_dir() and p.name.isdigit()) if folder.is_dir() else []
-
-
 class Checkpoints:
     """`save(next_round, state)`, `latest()` and `restore(like)` over one folder."""
 

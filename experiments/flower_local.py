@@ -67,11 +67,16 @@ class LocalFederation:
                                               "--database", str(self.folder / "superlink.db"),
                                               "--disable-runtime-dependency-installation"])
         self._wait_for_link()
-        for i in range(self.n_nodes):
-            self.nodes.append(self._start(f"supernode{i}", [
-                _tool("flower-supernode"), "--insecure", "--superlink", f"127.0.0.1:{self.port}",
-                "--port", str(_free_port())]))
+        self.nodes = [self._node(i) for i in range(self.n_nodes)]
         return self
+
+    def _node(self, index: int) -> subprocess.Popen:
+        return self._start(f"supernode{index}", [_tool("flower-supernode"), "--insecure", "--superlink",
+                                                 f"127.0.0.1:{self.port}", "--port", str(_free_port())])
+
+    def restart_node(self, index: int) -> None:
+        """A new SuperNode in the place of `index` (after `kill_node`): a machine back up, with a new node ID."""
+        self.nodes[index] = self._node(index)
 
     def _wait_for_link(self, timeout_s: float = 60.0) -> None:
         """Until the SuperLink accepts connections on its port (a `flwr run` before that is refused)."""

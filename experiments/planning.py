@@ -21,9 +21,8 @@ from fdrl_jax.communication import tree_bytes
 from fdrl_jax.config import buffer_capacity
 from fdrl_jax.program import Program, make_program
 from experiments.cells import Cell, RunError
-from experiments.checkpoint import saved_rounds
 from experiments.device_memory import device_memory_limit, over_device_limit
-from experiments.run_folder import RunFolder, name_error, safe_name
+from experiments.run_folder import RunFolder, name_error, safe_name, saved_rounds
 
 
 class Plan(NamedTuple):
@@ -92,18 +91,20 @@ def _does_not_fit(cell: Cell, runs: int, need: float, budget: int, buffer_share:
             f"{why[1]}, run fewer --seeds or --clients, or shard the clients over more devices (--devices)")
 
 
-def _check_resumable(folders: list[RunFolder]) -> None:
-    """--resume continues from a checkpoint or refuses, before anything is written: a started run with no
-    checkpoint would otherwise lose its recorded rounds to a fresh start."""
-    started = [f for f in folders if f.started()]
-    for f in started:
-        if not saved_rounds(f.checkpoint_path):
-            raise RunError(f"--resume: {f.path} has rounds recorded but no checkpoint to continue from (it ran "
-                           "without --checkpoint-every); --force starts it over, deleting them")
-    if started and len(started) < len(folders):
-        fresh = next(f for f in folders if not f.started())
-        raise RunError(f"--resume: {started[0].path} has started and {fresh.path} has not, and they run as one "
+def _check_resumable(folders: list[RunFolder], console: Console) -> None:
+    """--resume continues from the cells' checkpoints, or refuses before anything is written where some
+    cells have one and others never started (they run as one program). Rounds recorded with no checkpoint
+    to continue from (a run killed before its first, or one without --checkpoint-every) are run again
+    from the first round, which records the same rows, and said so."""
+    saved = [f for f in folders if saved_rounds(f.checkpoint_path)]
+    fresh = [f for f in folders if not f.started()]
+    if saved and fresh:
+        raise RunError(f"--resume: {saved[0].path} has started and {fresh[0].path} has not, and they run as one "
                        "program; resume the started cells alone (--only) and then run the others")
+    if len(saved) < len(folders) and (lost := [f for f in folders if f.rows()]):
+        console.print(f"[yellow]--resume: {lost[0].path} has rounds recorded but no checkpoint to continue from "
+                      "(none was due yet, or it ran without --checkpoint-every); running it again from round 1[/]",
+                      soft_wrap=True)
 
 
 def _folders(group: list[Cell], out_root: str | Path, force: bool) -> list[RunFolder]:
@@ -112,7 +113,7 @@ def _folders(group: list[Cell], out_root: str | Path, force: bool) -> list[RunFo
         raise RunError(why)
     folders = [RunFolder(Path(out_root) / safe_name(c.name)) for c in group]
     for c, f in zip(group, folders):
-        if f.path.is_dir() and f.recorded_config() is None and any(f.path.iterdir()):  # not even under --force
+        if f.foreign_files():  # not even under --force
             raise RunError(f"{f.path} holds files that no fdrl run wrote (or its config.json is damaged); "
                            "choose another name or --out, or move them")
         if (other := f.recorded_name()) not in (None, c.name) and not force:  # Run vs run on a case-folding disk
@@ -121,7 +122,7 @@ def _folders(group: list[Cell], out_root: str | Path, force: bool) -> list[RunFo
     return folders
 
 
-def _check_unfinished(todo: list[tuple[Cell, RunFolder]], resume: bool) -> None:
+def _check_unfinished(todo: list[tuple[Cell, RunFolder]], resume: bool, console: Console) -> None:
     """Without --force, a folder is continued only as it was asked for, and never silently started over."""
     for c, f in todo:
         recorded = f.recorded_config()
@@ -131,7 +132,7 @@ def _check_unfinished(todo: list[tuple[Cell, RunFolder]], resume: bool) -> None:
         if f.started() and not resume:
             raise RunError(f"{f.path} holds an unfinished run; pass --resume to continue it or --force to start over")
     if resume:
-        _check_resumable([f for _, f in todo])
+        _check_resumable([f for _, f in todo], console)
 
 
 def plan_group(group: list[Cell], out_root: str | Path, *, force: bool = False, resume: bool = False,
@@ -147,12 +148,15 @@ def plan_group(group: list[Cell], out_root: str | Path, *, force: bool = False, 
     if not todo:
         return None
     if not force:
-        _check_unfinished(todo, resume)
+        _check_unfinished(todo, resume, console)
 
     config = todo[0][0].config
     batch = config.clients * sum(c.config.seeds for c, _ in todo)  # environments stepped together
     env = make_env(config.task, config.env, batch)  # raises TaskUnavailable before anything is written
-    if len({c.config.env.obs_noise for c, _ in todo}) > 1:
+    # psi is a leaf where runs of several noise levels are batched, and where a resumed run's checkpoint was
+    # saved so (the rest of its group finished before it): the values are the same either way
+    resumed_leaf = resume and any(f.recorded_noise_leaf() and f.started() for _, f in todo)
+    if len({c.config.env.obs_noise for c, _ in todo}) > 1 or resumed_leaf:
         env = dataclasses.replace(env, noise_leaf=True)
     host = env.task.host
     if host and (checkpoint_every or resume):

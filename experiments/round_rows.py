@@ -73,6 +73,7 @@ def run_meta(cell: Cell, strategy, agent, buffer, group: list[Cell], env) -> dic
         "sparsity": _layer_sparsity(agent),
         "replay_bytes_per_client": tree_bytes(buffer.data),
         "batched_with": [c.name for c in group],
+        "noise_leaf": env.noise_leaf,  # psi a leaf of the saved state: runs of several noise levels batched
         "simulator": env.task.name,  # with the physics engine that env.backend "auto" picked (e.g. hopper-mujoco)
         "versions": {"fdrl_jax": fdrl_jax.__version__, "jax": jax.__version__, "python": platform.python_version()},
         "device": str(jax.devices()[0].device_kind),

@@ -7,6 +7,26 @@
 
 A cell is finished when its summary exists and its recorded config equals the one asked for; a
 finished cell is skipped unless forced.
+
+The order of a run's writes, and why a kill (SIGKILL included) after any of them leaves a folder that
+`--resume` continues, or a plain rerun starts, to the rows of a run never killed (tests/test_kills.py):
+
+1. The cell's folder, and its empty checkpoint folder where checkpoints are kept: a folder with nothing
+   recorded is not a started run (`RunFolder.started`), and an empty checkpoint folder is not foreign.
+2. summary.json removed (a forced or resumed cell): without it the cell is unfinished, so continued.
+3. config.json, to a temporary file renamed over it: the old file or the new, never half of one; a
+   temporary left by a kill is ignored (`is_temporary`).
+4. metrics.jsonl cut to the resume point, the same way, then opened for appending.
+5. Per chunk, its rows (one line per round and seed, flushed at the chunk's end), then its checkpoints
+   when due. A line cut short has no newline and is not a row; rows past the newest checkpoint are
+   dropped by the resume and recorded again; orbax makes a checkpoint visible by a rename once written,
+   and removes the oldest after it (a removal cut short leaves an unreadable older one, which a restore
+   falls back past only when the newer are unreadable too). Rows with no checkpoint yet are run again
+   from the first round by `--resume`, which records the same rows.
+6. summary.json, as in 3, last: it marks the run finished.
+
+In a group of batched cells each cell's steps are these; a kill between two cells' summaries leaves the
+rest of the group to resume alone, with the state layout its checkpoint was saved with (`noise_leaf`).
 """
 from __future__ import annotations
 
@@ -25,6 +45,18 @@ def write_text(path: str | Path, text: str) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text(text)
     tmp.replace(path)
+
+
+def saved_rounds(folder: str | Path) -> list[int]:
+    """The rounds of the checkpoints in `folder` (orbax's step folders), read without opening a manager,
+    which would create the folder."""
+    folder = Path(folder)
+    return sorted(int(p.name) for p in folder.iterdir() if p.is_dir() and p.name.isdigit()) if folder.is_dir() else []
+
+
+def is_temporary(path: Path) -> bool:
+    """A file `write_text` was writing when its process died."""
+    return path.name.startswith(".") and path.name.endswith(".tmp")
 
 
 def write_json(path: str | Path, data: Any) -> None:
@@ -99,6 +131,10 @@ class RunFolder:
     def recorded_config(self) -> dict | None:
         return self._recorded("config", dict)
 
+    def recorded_noise_leaf(self) -> bool:
+        """Whether the run's saved state holds psi as a leaf (it was batched with other noise levels)."""
+        return self._recorded("noise_leaf", bool) is True
+
     def recorded_name(self) -> str | None:
         """The run name that made this folder (older folders do not record it)."""
         return self._recorded("name", str)
@@ -107,7 +143,18 @@ class RunFolder:
         return self.summary_path.exists() and self.recorded_config() == config
 
     def started(self) -> bool:
-        return self.metrics_path.exists() or self.checkpoint_path.exists()
+        """Something a rerun would lose: a round recorded or a checkpoint saved (an empty log or checkpoint
+        folder, as a run killed before its first round leaves them, is not)."""
+        return bool(self.rows()) or bool(saved_rounds(self.checkpoint_path))
+
+    def foreign_files(self) -> bool:
+        """Whether the folder holds files but no readable config.json of a run. What a run killed before
+        its config.json was written leaves does not count: its half-written temporary files, and the
+        empty checkpoint folder that opening its checkpoints makes."""
+        if not self.path.is_dir() or self.recorded_config() is not None:
+            return False
+        ours = lambda p: is_temporary(p) or (p == self.checkpoint_path and p.is_dir() and not any(p.iterdir()))
+        return any(not ours(p) for p in self.path.iterdir())
 
     def summary(self) -> dict:
         return json.loads(self.summary_path.read_text())
@@ -116,9 +163,12 @@ class RunFolder:
         write_json(self.path / name, data)
 
     def rows(self, before_round: int | None = None) -> list[dict]:
+        """The recorded rows (of the rounds before `before_round`). A last line without its newline is a
+        row cut short by a kill and is not one."""
         if not self.metrics_path.exists():
             return []
-        rows = [json.loads(line) for line in self.metrics_path.read_text().splitlines() if line.strip()]
+        lines = self.metrics_path.read_text().split("\n")[:-1]  # what follows the last newline is partial
+        rows = [json.loads(line) for line in lines if line.strip()]
         return [r for r in rows if before_round is None or r["round"] < before_round]
 
     def truncate_rows(self, before_round: int) -> list[dict]:

@@ -1,6 +1,8 @@
 """fdrl_jax's Flower app deployed for real: a SuperLink and two SuperNodes as processes on loopback, and
 `flwr run` of three rounds of Ours+QAvg on Pendulum. The global model it ends with is the compiled
-program's own; a SuperNode killed mid-run stops the run with a line naming it, within the reply timeout."""
+program's own; a SuperNode killed mid-run stops the run with a line naming it, within the reply timeout,
+and the run continued from its out folder (`resume = true`) once the node is back ends with the
+program's global model."""
 import json
 import time
 
@@ -64,7 +66,9 @@ def test_three_rounds_through_flower_give_the_programs_global_model_and_a_lost_n
 
         killer = threading.Thread(target=kill_after_first_round, daemon=True)
         killer.start()
-        lost = fed.run({"flags": f"{FLAGS} --rounds 8", "out": str(out), "reply-timeout": 60}, timeout_s=600)
+        kept = str(tmp_path / "kept")  # where each client keeps its state after every message (one machine here)
+        lost = fed.run({"flags": f"{FLAGS} --rounds 8", "out": str(out), "reply-timeout": 60, "client-state": kept},
+                       timeout_s=600)
         killer.join(timeout=1)
         # the SuperLink answers for a node that stopped beating ("Node Unavailable"), or the reply timeout ends
         status = json.loads((out / "status.json").read_text())
@@ -73,3 +77,19 @@ def test_three_rounds_through_flower_give_the_programs_global_model_and_a_lost_n
         assert f"fdrl flower: error: {status['error']}" in lost.output
         assert len((out / "metrics.jsonl").read_text().splitlines()) == 1  # round 1 as it finished
         assert lost.seconds < 400
+
+        # continued (resume = true) once the machine is back: the server resends the round it had not
+        # committed, both clients restore what they kept, and the run ends with the program's global model
+        fed.restart_node(1)
+        done = fed.run({"flags": f"{FLAGS} --rounds 8", "out": str(out), "reply-timeout": 300, "resume": True,
+                        "client-state": kept}, timeout_s=900)
+        assert done.returncode == 0, done.output[-3000:]
+        assert "resume: continuing the run in" in done.output and "had no state" not in done.output
+        rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+        assert [r["round"] for r in rows] == list(range(8))
+        config, expected = _program_server(f"{FLAGS} --rounds 8")
+        saved = dict(np.load(out / "global.npz"))
+        server = decode({n[len("server/"):]: a for n, a in saved.items() if n.startswith("server/")},
+                        make_server_role(config).server_like)
+        for ours, theirs in zip(jax.tree.leaves(key_data(server)), jax.tree.leaves(key_data(expected))):
+            np.testing.assert_allclose(np.asarray(ours), np.asarray(theirs), rtol=1e-5, atol=1e-6)

@@ -9,6 +9,7 @@ import pytest
 from fdrl_jax import Config, SparseConfig, TD3Config, make_program, validate
 from fdrl_jax.communication import payload_bytes
 from fdrl_jax.flower.codec import CodecError, decode, encode, named_leaves, wire_bytes
+from fdrl_jax.flower.continuation import ServerCheckpoint, load_client, load_server, save_client, save_server
 from fdrl_jax.flower.exchange import broadcast, client_message, read_broadcast, serve
 from fdrl_jax.flower.roles import make_client_role, make_server_role
 from tests.helpers import key_data
@@ -17,20 +18,35 @@ SMALL = dict(task="pendulum", clients=2, rounds=3, local_steps=12,
              td3=TD3Config(hidden=8, batch_size=8, warmup_steps=6), sparse=SparseConfig(topology_interval=6))
 
 
-def _deployed(config):
-    """`serve` with every client's messages handled in this process: (server, global payload, rows, roles)."""
-    clients = [make_client_role(config, i) for i in range(config.clients)]
+def _clients_send(config, clients, kept=None, die_at=None):
+    """The exchange's `send` with every client's messages handled in this process. `kept`: a folder where
+    each client keeps its state after each message, as the ClientApp does with `client-state`, and
+    restores it from at its first message; `die_at`: the round at which the server dies, once the
+    clients have answered it."""
     saved = [None] * config.clients
 
     def send(round_index, message, final):
         replies = []
         for i in reversed(range(config.clients)):  # replies come in any order
+            if saved[i] is None and kept is not None and round_index > 0:
+                saved[i] = load_client(kept, "run", i, round_index - 1)
             saved[i], reply = client_message(clients[i], saved[i], round_index, message, final)
+            if kept is not None and not final:
+                save_client(kept, "run", i, round_index, saved[i])
             replies.append(reply)
+        if round_index == die_at:
+            raise ConnectionError("the server died")
         return replies
 
+    return send
+
+
+def _deployed(config):
+    """`serve` with every client's messages handled in this process: (server, global payload, rows, roles)."""
+    clients = [make_client_role(config, i) for i in range(config.clients)]
     rows = []
-    server, global_payload = serve(make_server_role(config), config.rounds, send, lambda r, row: rows.append(row))
+    server, global_payload = serve(make_server_role(config), config.rounds, _clients_send(config, clients),
+                                   lambda r, row: rows.append(row))
     return server, global_payload, rows, clients
 
 
@@ -97,3 +113,45 @@ def test_payloads_decode_to_what_was_encoded_and_bad_records_are_named():
 def test_a_client_index_outside_the_federation_is_refused():
     with pytest.raises(ValueError, match=r"^client index: got 2; a federation of 2 clients has indices 0..1$"):
         make_client_role(Config(method="QAvg", **SMALL), 2)
+
+
+def _without_wall(rows):
+    return [{k: v for k, v in row.items() if k != "wall_s"} for row in rows]
+
+
+def test_a_run_continued_from_the_servers_saved_state_equals_the_uninterrupted_one(tmp_path):
+    """The server dies in round 2, after its clients answered it: the continued run resends round 2 from
+    server.npz, clients that kept their state restore it, and every row and the global model are those of
+    the run never stopped. Clients that kept nothing start from the global model, and the run goes on."""
+    config = validate(Config(method="Ours+QAvg", **SMALL))
+    server_ref, global_ref, rows_ref, clients = _deployed(config)
+    role, flags = make_server_role(config), "--the-run's flags"
+    rows = []
+
+    def on_commit(next_round, server, global_payload, row):
+        save_server(tmp_path, ServerCheckpoint(next_round, server, global_payload, row, "run"), flags)
+
+    with pytest.raises(ConnectionError):
+        serve(role, config.rounds, _clients_send(config, clients, tmp_path / "kept", die_at=2),
+              lambda r, row: rows.append(row), on_commit)
+    saved = load_server(tmp_path, role.server_like, role.global_like, flags)
+    assert saved.next_round == 2 and saved.row["round"] == 1 and "eval_return" not in saved.row
+    assert sorted(p.name for p in (tmp_path / "kept" / "run").iterdir()) == [
+        f"client-{i}-round-{r}.npz" for i in range(2) for r in (1, 2)]  # the last two rounds of each
+    start = (saved.next_round, saved.server, saved.global_payload, saved.row)
+    kept = [r for r in rows if r["round"] < saved.next_round - 1]  # what the ServerApp keeps of metrics.jsonl
+    server, global_payload = serve(role, config.rounds, _clients_send(config, clients, tmp_path / "kept"),
+                                   lambda r, row: kept.append(row), start=start)
+    assert _without_wall(kept) == _without_wall(rows_ref)
+    for ours, theirs in zip(jax.tree.leaves(key_data((server, global_payload))),
+                            jax.tree.leaves(key_data((server_ref, global_ref)))):
+        np.testing.assert_array_equal(np.asarray(ours), np.asarray(theirs))
+
+    lost = []  # no client kept its state: each starts round 2 from the global model, with an empty buffer
+    server, _ = serve(role, config.rounds, _clients_send(config, clients), lambda r, row: lost.append(row), start=start)
+    assert [r["round"] for r in lost] == [1, 2] and np.all(np.isfinite([r["eval_return"] for r in lost]))
+    assert lost[0]["eval_return"] == rows_ref[1]["eval_return"]  # round 1's model, evaluated before training
+    assert not all(np.array_equal(np.asarray(a), np.asarray(b))
+                   for a, b in zip(jax.tree.leaves(key_data(server)), jax.tree.leaves(key_data(server_ref))))
+    with pytest.raises(Exception, match="flags"):
+        load_server(tmp_path, role.server_like, role.global_like, "--other flags")

@@ -199,7 +199,6 @@ def test_the_fuzzed_resumes_each_refuse_with_their_own_reason(tmp_path, monkeypa
     reasons = {
         ("--resume",): "--resume needs --name",
         ("--resume", "--name", "hlaf"): "--resume: no run named 'hlaf' in runs; the runs there: done, half, notes, other, run",
-        ("--resume", "--name", "half"): "has rounds recorded but no checkpoint to continue from",
         ("--resume", "--name", "other"): "holds a run of another configuration",
         ("--name", "half"): "holds an unfinished run; pass --resume",
         ("--resume", "--name", "run"): "runs/run holds the run 'Run', not 'run' (this disk folds their names",
@@ -211,6 +210,9 @@ def test_the_fuzzed_resumes_each_refuse_with_their_own_reason(tmp_path, monkeypa
         assert _invoke(["run", *argv, "--out", "runs"]) == 2, argv
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and reason in err, (argv, err)
+    # rounds recorded and no checkpoint (a run killed before its first): --resume runs it again from round 1
+    assert _invoke(["run", "--resume", "--name", "half", "--out", "runs"]) == "accepted"
+    assert "has rounds recorded but no checkpoint to continue from" in capsys.readouterr().out
     assert _hashes(ws) == before
 
 

@@ -132,14 +132,18 @@ def _row(r: int, seconds: float, replies: list[Reply], global_payload: dict, mes
                for name in ("upload_bytes_dense", "upload_bytes_sparse", "upload_bytes_sent", "critic_loss")}}
 
 
-def serve(role: ServerRole, rounds: int, send: Send, on_round: Callable[[int, dict], None] | None = None
-          ) -> tuple[Any, dict]:
+def serve(role: ServerRole, rounds: int, send: Send, on_round: Callable[[int, dict], None] | None = None,
+          on_commit: Callable[[int, Any, dict, dict], None] | None = None,
+          start: tuple[int, Any, dict, dict | None] | None = None) -> tuple[Any, dict]:
     """The server's side of `rounds` rounds: each round's message, aggregation and commit; returns the
     final (server state, global payload). `on_round(r, row)` gets each round's row of metrics (the
     clients' evaluation returns, bytes, and `wall_s`: the seconds from sending round r's message to its
-    global payload) as soon as it is complete."""
-    server, message, row, global_payload = role.init(), None, None, None
-    for r in range(rounds + 1):
+    global payload) as soon as it is complete; `on_commit(next round, server, global payload, row)` each
+    committed round's state, `row` still without its evaluation returns; `start` = such a state continues
+    a run from it (fdrl_jax.flower.continuation)."""
+    first, server, global_payload, row = start if start is not None else (0, role.init(), None, None)
+    message = None if start is None else broadcast(global_payload, server, role.program.config.st)
+    for r in range(first, rounds + 1):
         t0 = time.perf_counter()
         replies = send(r, message, r == rounds)
         if row is not None and on_round is not None:
@@ -151,4 +155,6 @@ def serve(role: ServerRole, rounds: int, send: Send, on_round: Callable[[int, di
         server, global_payload = role.step(server, payloads, stored)
         message = broadcast(global_payload, server, role.program.config.st)
         row = _row(r, time.perf_counter() - t0, replies, global_payload, message)
+        if on_commit is not None:
+            on_commit(r + 1, server, global_payload, dict(row))
     return server, global_payload
