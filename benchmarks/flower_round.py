@@ -4,10 +4,18 @@
                                       [--rounds 5] [--out flower_round.json]
 
 The compiled round: `make_program` of the configuration (one run), one round per call, timed after a
-warm-up call (median over `--rounds` calls). Through Flower: a SuperLink and K SuperNodes on loopback
-(`experiments/flower_local.py`), one `flwr run` to fill JAX's compilation cache, then a run of `--rounds`
-rounds whose per-round wall times the ServerApp records (median). Bytes per client and round: dense,
-fdrl_jax's sparse count, and what the Flower app sent.
+warm-up call (median over `--rounds` calls). Through Flower, on both paths of a message (its node's warm
+worker, and the ClientApp process Flower starts for it: `fdrl_jax/flower/worker.py`): a SuperLink and K
+SuperNodes on loopback (`experiments/flower_local.py`), one `flwr run` to fill JAX's compilation cache,
+then a run of `--rounds` rounds whose per-round wall times the ServerApp records (median), and the split
+of one client's message (median seconds): `deliver`, from the server's push to the start of the
+ClientApp process (Flower: the SuperNode's pull, its SuperExec starting the process); `start`, from
+there to the app's code (Python, Flower, loading the app); `setup`, the client's programs (imports and building them, where not warm);
+`state`, restoring its state; `work`, adopting, evaluating and training (tracing and reading the
+compilation cache, where not warm); `keep`, storing its state; `exchange`, the rest of the app's code
+(handing the message to the worker and back, decoding and encoding); `return`, from the reply to its
+arrival at the server (Flower). Bytes per client and round:
+dense, fdrl_jax's sparse count, and what the Flower app sent.
 """
 from __future__ import annotations
 
@@ -39,14 +47,28 @@ def compiled_round_s(config, rounds: int) -> float:
     return statistics.median(times)
 
 
-def flower_rows(flags: str, rounds: int, folder: Path, nodes: int) -> list[dict]:
-    env = {"FDRL_COMPILE_CACHE": str(folder / "xla")}
-    with LocalFederation(nodes, folder, env=env) as fed:
+PATHS = {"worker": "1", "process per message": "0"}  # FDRL_FLOWER_WORKER of the SuperNodes' ClientApps
+PARTS = ("deliver", "start", "setup", "state", "work", "keep", "exchange", "return")
+
+
+def flower_rows(flags: str, rounds: int, folder: Path, nodes: int, worker: str) -> list[dict]:
+    env = {"FDRL_COMPILE_CACHE": str(folder / "xla"), "FDRL_FLOWER_WORKER": worker,
+           "FDRL_WORKER_DIR": str(folder / "workers")}
+    with LocalFederation(nodes, folder / f"fed{worker}", env=env) as fed:
         for name, n in (("warm", 2), ("timed", rounds)):
-            done = fed.run({"flags": f"{flags} --rounds {n}", "out": str(folder / name), "reply-timeout": 900})
-            if done.returncode != 0 or not (folder / name / "status.json").exists():
+            out = folder / f"{name}{worker}"
+            done = fed.run({"flags": f"{flags} --rounds {n}", "out": str(out), "reply-timeout": 900})
+            if done.returncode != 0 or not (out / "status.json").exists():
                 raise SystemExit(f"flwr run failed:\n{done.output[-3000:]}")
-    return [json.loads(line) for line in (folder / "timed" / "metrics.jsonl").read_text().splitlines()]
+    return [json.loads(line) for line in (folder / f"timed{worker}" / "metrics.jsonl").read_text().splitlines()]
+
+
+def message_split(rows: list[dict]) -> dict[str, float]:
+    """Median seconds of each part of a client's message over the rounds and clients (the first round's
+    messages, which start the workers, left out where there are more)."""
+    rows = rows[1:] if len(rows) > 1 else rows
+    return {part: statistics.median(x for r in rows for x in r["client_seconds"].get(part, []) if x is not None)
+            for part in PARTS if any(r["client_seconds"].get(part) for r in rows)}
 
 
 def main() -> None:
@@ -57,18 +79,24 @@ def main() -> None:
     args = parser.parse_args()
     config = run_config(args.flags.split())
     compiled = compiled_round_s(config, args.rounds)
+    paths = {}
     with tempfile.TemporaryDirectory() as tmp:
-        rows = flower_rows(args.flags, args.rounds, Path(tmp), config.clients)
-    flower = statistics.median(r["wall_s"] for r in rows)
+        for path, worker in PATHS.items():
+            rows = flower_rows(args.flags, args.rounds, Path(tmp), config.clients, worker)
+            paths[path] = {"s_per_round": statistics.median(r["wall_s"] for r in rows), "split": message_split(rows)}
     last = rows[-1]
     result = {
-        "flags": args.flags, "rounds": args.rounds, "device": str(jax.devices()[0]),
-        "compiled_s_per_round": compiled, "flower_s_per_round": flower, "flower_over_compiled": flower / compiled,
+        "flags": args.flags, "rounds": args.rounds, "device": str(jax.devices()[0]), "compiled_s_per_round": compiled,
+        "flower": paths,
         "upload_bytes_per_client": {k: last[f"upload_bytes_{k}"][0] for k in ("dense", "sparse", "sent")},
         "download_bytes_per_client": {k: last[f"download_bytes_{k}"] for k in ("dense", "sparse", "sent")},
     }
     print(f"{args.flags}, {args.rounds} rounds, {result['device']}")
-    print(f"  compiled round {compiled:.3f} s; through Flower {flower:.2f} s per round ({flower / compiled:.0f}x)")
+    print(f"  compiled round {compiled:.3f} s")
+    for path, p in paths.items():
+        split = ", ".join(f"{part} {s:.3f}" for part, s in p["split"].items())
+        print(f"  through Flower, {path}: {p['s_per_round']:.2f} s per round ({p['s_per_round'] / compiled:.1f}x); "
+              f"one message, s: {split}")
     for way in ("upload", "download"):
         b = result[f"{way}_bytes_per_client"]
         print(f"  {way} per client and round: dense {b['dense']:.0f} B, sparse (fdrl_jax's count) "

@@ -47,8 +47,10 @@ class LocalFederation:
         """`env`: more environment variables of every process (FDRL_COMPILE_CACHE, JAX_PLATFORMS, ...)."""
         self.folder = Path(folder)
         self.port = _free_port()
-        self.env = {**os.environ, "FLWR_HOME": str(self.folder / "flwr-home"), **(env or {}),
-                    "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}"}
+        # Flower's SuperExec looks for a message to start a ClientApp for once a second by default: on one
+        # machine, where a round's messages come seconds apart, every 50 ms costs nothing and saves ~0.5 s each
+        self.env = {**os.environ, "FLWR_HOME": str(self.folder / "flwr-home"), "FLWR_SUPEREXEC_TASK_POLL_INTERVAL": "0.05",
+                    **(env or {}), "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}"}
         self.n_nodes = nodes
         self.link: subprocess.Popen | None = None
         self.nodes: list[subprocess.Popen] = []

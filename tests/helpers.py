@@ -23,6 +23,26 @@ TINY_ARGV = ["--method", "QAvg", "--rounds", "4", "--local-steps", "5", "--chunk
              "--clients", "2", "--td3.hidden", "8", "--td3.batch-size", "4", "--td3.warmup-steps", "3"]
 
 
+# TINY's run as a grid file: QAvg and ST+QAvg at two noise levels (two programs of two batched cells each)
+def tiny_grid(name: str) -> str:
+    return f"""name = "{name}"
+[base]  # TINY's run: its programs are the session's from other tests
+task = "pendulum"
+clients = 2
+seeds = 2
+rounds = 4
+local_steps = 5
+chunk_rounds = 1
+[base.td3]
+hidden = 8
+batch_size = 4
+warmup_steps = 3
+[grid]
+method = ["QAvg", "ST+QAvg"]
+"env.obs_noise" = [0.0, 1.0]
+"""
+
+
 def small_config(**changes) -> Config:
     td3 = changes.pop("td3", TD3Config(hidden=16, batch_size=8, warmup_steps=10))
     sparse_cfg = changes.pop("sparse", SparseConfig(sparsity=0.5, topology_interval=5))

@@ -1,6 +1,5 @@
 """The experiment layer: presets, grid validation, batching, resume, NaN handling, skip and reports."""
 import json
-import textwrap
 
 import envs
 import numpy as np
@@ -13,7 +12,7 @@ from experiments.presets import table_cells
 from experiments.cells import Cell, Interrupted, RunError
 from experiments.runner import run_cells, run_group
 from fdrl_jax.config import ConfigError, TD3Config
-from tests.helpers import TINY, TINY_ARGV, small_config
+from tests.helpers import TINY, TINY_ARGV, small_config, tiny_grid
 
 
 def with_init(plan, init):
@@ -220,23 +219,7 @@ def test_non_finite_loss_stops_its_group_names_it_and_keeps_the_rest(tmp_path):
 
 def test_grid_batches_noise_levels_skips_finished_cells_and_reports(tmp_path, capsys):
     grid = tmp_path / "g.toml"
-    grid.write_text(textwrap.dedent("""
-        name = "g"
-        [base]  # TINY's run: its programs are the session's from other tests
-        task = "pendulum"
-        clients = 2
-        seeds = 2
-        rounds = 4
-        local_steps = 5
-        chunk_rounds = 1
-        [base.td3]
-        hidden = 8
-        batch_size = 4
-        warmup_steps = 3
-        [grid]
-        method = ["QAvg", "ST+QAvg"]
-        "env.obs_noise" = [0.0, 1.0]
-    """))
+    grid.write_text(tiny_grid("g"))
     cells = load_grid(grid)
     assert [c.name for c in cells] == ["g-pendulum-qavg-env.obs_noise0.0", "g-pendulum-qavg-env.obs_noise1.0",
                                        "g-pendulum-st+qavg-env.obs_noise0.0", "g-pendulum-st+qavg-env.obs_noise1.0"]

@@ -155,3 +155,60 @@ def test_a_run_continued_from_the_servers_saved_state_equals_the_uninterrupted_o
                    for a, b in zip(jax.tree.leaves(key_data(server)), jax.tree.leaves(key_data(server_ref))))
     with pytest.raises(Exception, match="flags"):
         load_server(tmp_path, role.server_like, role.global_like, "--other flags")
+
+
+def _request(index, round_index, message=None, final=False):
+    flags = ["--task", "pendulum", "--method", "Ours+QAvg", "--clients", "2", "--rounds", "3", "--local-steps", "12",
+             "--td3.hidden", "8", "--td3.batch-size", "8", "--td3.warmup-steps", "6", "--sparse.topology-interval", "6"]
+    return {"flags": flags, "index": index, "round": round_index, "run_id": "run", "final": final,
+            "arrays": None if message is None else message.arrays, "aliases": {} if message is None else message.aliases,
+            "kept": None}
+
+
+def test_a_nodes_worker_answers_as_the_client_itself_and_ends_with_its_node(tmp_path, monkeypatch):
+    """Two rounds of client 0 through a worker process (fdrl_jax.flower.worker) give the uploads of the
+    same messages handled here; a bad request is its own error; the worker ends once its node does."""
+    import subprocess
+    import time
+
+    from flwr.app import Context, RecordDict
+
+    from fdrl_jax.flower import worker
+    from fdrl_jax.flower.apps import _ContextStore
+
+    monkeypatch.setenv("FDRL_WORKER_DIR", str(tmp_path))
+    config = validate(Config(method="Ours+QAvg", **SMALL))
+    here, node = {}, subprocess.Popen(["sleep", "600"])  # `node`: the process whose end ends the worker
+    try:
+        first = [worker.handle(_request(i, 0), lambda: here) for i in range(2)]
+        role = make_server_role(config)
+        stacked = jax.tree.map(lambda *xs: np.stack(xs), *[decode(r["arrays"], role.payload_like) for r in first])
+        server, global_payload = role.step(role.init(), stacked, np.array([r["metrics"]["stored"] for r in first],
+                                                                          np.int32))
+        message = broadcast(global_payload, server, config.st)
+        second = worker.handle(_request(0, 1, message), lambda: here)
+        # the same messages in the worker, and here with the state in a node's context (FDRL_FLOWER_WORKER=0)
+        context = Context(run_id=1, node_id=7, node_config={}, state=RecordDict(), run_config={})
+        for request, expected in ((_request(0, 0), first[0]), (_request(0, 1, message), second)):
+            for got in (worker.ask(7, request, parent=node.pid), worker.handle(request, lambda: _ContextStore(context))):
+                assert got["arrays"].keys() == expected["arrays"].keys()
+                for name, array in expected["arrays"].items():
+                    np.testing.assert_array_equal(got["arrays"][name], array, err_msg=name)
+                assert {k: v for k, v in got["metrics"].items() if not k.startswith("seconds-")} == \
+                    {k: v for k, v in expected["metrics"].items() if not k.startswith("seconds-")}
+        assert second["metrics"]["fresh"] == 0.0 and "eval_return" in second["metrics"]
+        with pytest.raises(worker.WorkerError, match="client index: got 5"):
+            worker.ask(7, _request(5, 0), parent=node.pid)
+    finally:
+        node.kill()
+        node.wait()
+    def listening():
+        conn = worker._try_connect(tmp_path / "node-7.sock", tmp_path / "node-7.key")
+        if conn is not None:
+            conn.close()
+        return conn is not None
+
+    deadline = time.monotonic() + 30
+    while listening() and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not listening()

@@ -12,7 +12,6 @@ import json
 import signal
 import subprocess
 import sys
-import textwrap
 import time
 from pathlib import Path
 
@@ -21,8 +20,8 @@ import pytest
 
 from experiments.cli import main
 from experiments.run_folder import RunFolder
-from helpers import TINY_ARGV
-from kill_at import DiskChanges
+from tests.helpers import TINY_ARGV, tiny_grid
+from tests.kill_at import DiskChanges
 
 ROOT = Path(__file__).resolve().parent.parent
 KILL_AT = Path(__file__).resolve().parent / "kill_at.py"
@@ -30,23 +29,7 @@ KILL_AT = Path(__file__).resolve().parent / "kill_at.py"
 # continuing command batched (the cells of a group that had finished are not run again)
 TIMINGS = {"wall_seconds", "compile_seconds", "rounds_per_second", "client_updates_per_second", "resumed_at_round",
            "run_dir", "batched_runs"}
-GRID = textwrap.dedent("""
-    name = "k"
-    [base]  # TINY's run (tests/helpers.py): its programs are the session's from other tests
-    task = "pendulum"
-    clients = 2
-    seeds = 2
-    rounds = 4
-    local_steps = 5
-    chunk_rounds = 1
-    [base.td3]
-    hidden = 8
-    batch_size = 4
-    warmup_steps = 3
-    [grid]
-    method = ["QAvg", "ST+QAvg"]
-    "env.obs_noise" = [0.0, 1.0]
-""")
+GRID = tiny_grid("k")
 
 
 def _run_argv(out: Path) -> list[str]:

@@ -17,6 +17,7 @@ import io
 import json
 import os
 import shlex
+import sys
 import time
 from pathlib import Path
 
@@ -32,6 +33,7 @@ client_app = ClientApp()
 server_app = ServerApp()
 
 STATE = "fdrl.client"  # the key of the client's saved arrays in its context.state
+ROUND = "fdrl.round"  # and of the round they are the state after
 
 
 class FlowerRunError(RuntimeError):
@@ -51,17 +53,6 @@ def config_of(context: Context) -> Config:
         raise FlowerRunError(f"run config 'flags' ({flags!r}): {error}") from None
 
 
-def _compile_cache() -> None:
-    """Each message runs in a fresh ClientApp process: its programs are compiled once per machine and
-    read back from JAX's persistent cache by the later messages."""
-    import jax
-
-    folder = os.environ.get("FDRL_COMPILE_CACHE", str(Path.home() / ".cache" / "fdrl_jax" / "xla"))
-    jax.config.update("jax_compilation_cache_dir", folder)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
-
-
 def to_record(arrays: dict[str, np.ndarray]) -> ArrayRecord:
     return ArrayRecord({name: Array(np.asarray(x, order="C")) for name, x in arrays.items()})  # 0-d stays 0-d
 
@@ -71,41 +62,66 @@ def from_record(record: ArrayRecord) -> dict[str, np.ndarray]:
 
 
 def _client(msg: Message, context: Context, final: bool) -> Message:
-    from fdrl_jax.flower.continuation import load_client, save_client
-    from fdrl_jax.flower.exchange import Broadcast, client_message
-    from fdrl_jax.flower.roles import make_client_role
-
-    _compile_cache()
+    """One message: handed to the node's worker (fdrl_jax.flower.worker), or handled in this process."""
+    entered, started = time.time(), _process_age()
     head = msg.content["fdrl"]
-    index, round_index, run_id = int(head["index"]), int(head["round"]), str(head["run-id"])
-    role = make_client_role(config_of(context), index)
-    kept = _client_state_folder(context)
-    if STATE in context.state:
-        saved = from_record(context.state[STATE])
-    else:  # this run's first message here: a continued run's client restores what it kept on this machine
-        saved = load_client(kept, run_id, index, round_index - 1) if kept is not None and round_index > 0 else None
-    message = None
-    if "broadcast" in msg.content:
-        message = Broadcast(from_record(msg.content["broadcast"]),
-                            dict(zip(head["alias-names"], head["alias-targets"])))
-    fresh = saved is None and round_index > 0
-    saved, reply = client_message(role, saved, round_index, message, final)
-    context.state[STATE] = to_record(saved)
-    if kept is not None and not final:
-        save_client(kept, run_id, index, round_index, saved)
-    metrics = {**reply.metrics, "index": reply.index, "num-examples": local_steps(role.program.config),
-               "fresh": float(fresh)}
+    config_of(context)  # a bad flag is refused here, in one line naming it
+    request = {"flags": shlex.split(str(context.run_config.get("flags", ""))), "index": int(head["index"]),
+               "round": int(head["round"]), "run_id": str(head["run-id"]), "final": final,
+               "arrays": from_record(msg.content["broadcast"]) if "broadcast" in msg.content else None,
+               "aliases": dict(zip(head["alias-names"], head["alias-targets"])),
+               "kept": str(context.run_config.get("client-state", "")).strip() or None}
+    t0 = time.perf_counter()
+    if _use_worker():
+        from fdrl_jax.flower.worker import ask
+
+        reply = ask(context.node_id, request)
+    else:
+        from fdrl_jax.flower.worker import compile_cache, handle
+
+        compile_cache()
+        reply = handle(request, lambda: _ContextStore(context))
+    metrics = reply["metrics"]
+    metrics["seconds-exchange"] = time.perf_counter() - t0 - sum(v for k, v in metrics.items() if k.startswith("seconds-"))
+    if started is not None:
+        metrics["seconds-start"], metrics["clock-started"] = started, entered - started
+    metrics["clock-replied"] = time.time()
     content = RecordDict({"metrics": MetricRecord(metrics)})
-    if reply.arrays is not None:
-        content["upload"] = to_record(reply.arrays)
+    if reply["arrays"] is not None:
+        content["upload"] = to_record(reply["arrays"])
     return Message(content, reply_to=msg)
 
 
-def _client_state_folder(context: Context) -> Path | None:
-    """The run config's `client-state`: where each client keeps its state after every message, on its
-    own machine (None: not kept)."""
-    folder = str(context.run_config.get("client-state", "")).strip()
-    return Path(folder).expanduser() if folder else None
+def _use_worker() -> bool:
+    """Whether this message goes to the node's worker: by default where Flower starts a process per
+    message (`flwr-clientapp`); `FDRL_FLOWER_WORKER` = 0 or 1 decides otherwise."""
+    choice = os.environ.get("FDRL_FLOWER_WORKER", "auto")
+    return sys.argv[0].endswith("flwr-clientapp") if choice == "auto" else choice != "0"
+
+
+def _process_age() -> float | None:
+    """Seconds since this process started (Linux), or None: Python's start, Flower's, the app's loading."""
+    try:
+        fields = Path("/proc/self/stat").read_text().rsplit(")", 1)[1].split()
+        return time.clock_gettime(time.CLOCK_BOOTTIME) - int(fields[19]) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError, AttributeError):
+        return None
+
+
+class _ContextStore:
+    """The client's state in its node's stateful context, as `worker.handle` reads and writes states."""
+
+    def __init__(self, context: Context):
+        self.context = context
+
+    def get(self, key):
+        if STATE not in self.context.state:
+            return None
+        return int(self.context.state[ROUND]["round"]), from_record(self.context.state[STATE])
+
+    def __setitem__(self, key, held) -> None:
+        self.context.state[ROUND] = ConfigRecord({"round": held[0]})
+        self.context.state[STATE] = to_record(held[1])
 
 
 @client_app.train()
@@ -148,8 +164,9 @@ def _make_send(grid: Grid, nodes: list[int], timeout_s: float, run_id: str):
             content["fdrl"] = ConfigRecord(head)
             kind = MessageType.EVALUATE if final else MessageType.TRAIN
             messages.append(Message(content, dst_node_id=node, message_type=kind))
+        pushed, arrived = time.time(), {}
         sent = dict(zip(grid.push_messages(messages), range(len(nodes))))
-        replies = _pull(grid, sent, timeout_s)
+        replies = _pull(grid, sent, timeout_s, arrived)
         step = "the final evaluation" if final else f"round {round_index + 1}"
         if lost := [(i, nodes[i]) for i in sent.values() if i not in replies]:
             named = ", ".join(f"client {i} (node {n})" for i, n in lost)
@@ -161,26 +178,37 @@ def _make_send(grid: Grid, nodes: list[int], timeout_s: float, run_id: str):
             if msg.content["metrics"].get("fresh", 0.0):
                 print(f"{step}: client {i} (node {nodes[i]}) had no state of the round before; it starts from "
                       "the global model with an empty replay buffer", flush=True)
-        return [_reply(msg, Reply) for msg in replies.values()]
+        return [_reply(msg, Reply, _trip(msg, pushed, arrived[i])) for i, msg in replies.items()]
 
     return send
 
 
-def _pull(grid: Grid, sent: dict[str, int], timeout_s: float) -> dict[int, Message]:
-    """{client index: reply} of the messages `sent` ({message ID: client index}) that came within `timeout_s`."""
+def _trip(msg: Message, pushed: float, arrived: float) -> dict[str, float]:
+    """The seconds Flower took to bring a message to its ClientApp process's start (`deliver`) and its reply
+    back (`return`), from the wall clocks of the two ends: meaningful where they share a machine."""
+    metrics = msg.content["metrics"]
+    if "clock-started" not in metrics:
+        return {}
+    return {"seconds-deliver": metrics["clock-started"] - pushed, "seconds-return": arrived - metrics["clock-replied"]}
+
+
+def _pull(grid: Grid, sent: dict[str, int], timeout_s: float, arrived: dict[int, float]) -> dict[int, Message]:
+    """{client index: reply} of the messages `sent` ({message ID: client index}) that came within `timeout_s`;
+    `arrived` gets each one's wall-clock time of arrival."""
     replies: dict[int, Message] = {}
     deadline = time.monotonic() + timeout_s
     while len(replies) < len(sent) and time.monotonic() < deadline:
         waiting = [m for m, i in sent.items() if i not in replies]
         for msg in grid.pull_messages(waiting):
-            replies[sent[msg.metadata.reply_to_message_id]] = msg
+            index = sent[msg.metadata.reply_to_message_id]
+            replies[index], arrived[index] = msg, time.time()
         if len(replies) < len(sent):
-            time.sleep(0.2)
+            time.sleep(0.05)  # a pull is one request to the SuperLink on its machine: cheap beside a round
     return replies
 
 
-def _reply(msg: Message, reply_type):
-    metrics = dict(msg.content["metrics"])
+def _reply(msg: Message, reply_type, extra: dict | None = None):
+    metrics = {**dict(msg.content["metrics"]), **(extra or {})}
     arrays = from_record(msg.content["upload"]) if "upload" in msg.content else None
     return reply_type(int(metrics["index"]), arrays, metrics)
 
@@ -195,8 +223,9 @@ def server_main(grid: Grid, context: Context) -> None:
     from fdrl_jax.flower.continuation import ServerCheckpoint, save_server
     from fdrl_jax.flower.exchange import serve
     from fdrl_jax.flower.roles import make_server_role
+    from fdrl_jax.flower.worker import compile_cache
 
-    _compile_cache()
+    compile_cache()
     config, flags = config_of(context), str(context.run_config.get("flags", ""))
     out = Path(str(context.run_config.get("out", "flower-runs")))
     role = make_server_role(config)

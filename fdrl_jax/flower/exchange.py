@@ -126,10 +126,14 @@ def _row(r: int, seconds: float, replies: list[Reply], global_payload: dict, mes
     """Round r's metrics, but for the evaluation returns that come with the next round's replies."""
     ordered = sorted(replies, key=lambda m: m.index)
     down = payload_sizes(global_payload)
+    timed = sorted({name for m in ordered for name in m.metrics if name.startswith("seconds-")})
     return {"round": r, "wall_s": seconds, "download_bytes_dense": down["dense"],
             "download_bytes_sparse": down["sparse"], "download_bytes_sent": wire_bytes(message.arrays),
             **{name: [m.metrics[name] for m in ordered]
-               for name in ("upload_bytes_dense", "upload_bytes_sparse", "upload_bytes_sent", "critic_loss")}}
+               for name in ("upload_bytes_dense", "upload_bytes_sparse", "upload_bytes_sent", "critic_loss")},
+            # where each client's message went (the Flower app's parts: fdrl_jax.flower.worker)
+            **({"client_seconds": {name[len("seconds-"):]: [m.metrics.get(name) for m in ordered] for name in timed}}
+               if timed else {})}
 
 
 def serve(role: ServerRole, rounds: int, send: Send, on_round: Callable[[int, dict], None] | None = None,
