@@ -93,26 +93,32 @@ def schedule_difference(a: dict, b: dict, prefix: str = "") -> list[str]:
 def pair_runs(runs: list[dict]) -> tuple[list[tuple[dict, dict]], list[str]]:
     """(baseline, variant) pairs among report runs, and one note per variant that found no comparable X.
 
-    A run is matched on its table, task and setting; its baseline is the run of the bare label."""
+    A run is matched on its table, task and setting; its baseline is a run of the bare label with the
+    same settings (in a sweep, the one of its own values)."""
     def key(r, label):
         return r["cell"]["table"], r["cell"]["column"], r["cell"]["setting"], label
 
-    baselines = {key(r, r["label"]): r for r in runs if _base_label(r["label"]) is None}
+    baselines: dict[tuple, list[dict]] = {}
+    for r in runs:
+        if _base_label(r["label"]) is None:
+            baselines.setdefault(key(r, r["label"]), []).append(r)
     pairs, notes = [], []
     for r in runs:
         base = _base_label(r["label"])
         if base is None:
             continue
-        x = baselines.get(key(r, base))
-        if x is None:
+        candidates = baselines.get(key(r, base), [])
+        if not candidates:
             notes.append(f"{r['cell']['row']} on {r['cell']['column']}: no {base} run to compare with")
             continue
-        differ = schedule_difference(x["config"], r["config"])
-        if differ:
+        # of a sweep's baselines, the one of the variant's own settings
+        same = [x for x in candidates if not schedule_difference(x["config"], r["config"])]
+        if not same:
+            x = candidates[0]
             notes.append(f"{r['cell']['row']} on {r['cell']['column']}: not compared with {x['cell']['row']}, "
-                         f"their settings differ in {', '.join(differ)}")
+                         f"their settings differ in {', '.join(schedule_difference(x['config'], r['config']))}")
             continue
-        pairs.append((x, r))
+        pairs.append((same[0], r))
     return pairs, notes
 
 

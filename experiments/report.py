@@ -29,18 +29,18 @@ class ReportError(ValueError):
 
 
 def load_runs(folder: Path) -> tuple[list[dict], list[str]]:
-    """(finished runs, names of unfinished ones) under `folder`; a run folder that fdrl did not write as it
-    reads (a damaged or hand-edited file) is refused by name, before anything is written."""
+    """(finished runs, names of unfinished ones) under `folder`, or `folder` itself where it is one run's;
+    a run folder that fdrl did not write as it reads (a damaged or hand-edited file) is refused by name,
+    before anything is written."""
     try:
         is_dir = folder.is_dir()
     except OSError as err:  # a name too long to look up
         raise ReportError(f"folder: {str(folder)[:80]!r}: {err.strerror}") from None
     if not is_dir:
         raise ReportError(f"folder: {folder} is not a directory")
-    if (folder / "config.json").exists():
-        raise ReportError(f"folder: {folder} is one run's folder; pass the folder that holds it ({folder.parent})")
+    one = (folder / "config.json").exists()  # one run's own folder
     runs, unfinished = [], []
-    for path in sorted(p for p in folder.iterdir() if (p / "config.json").exists()):
+    for path in [folder] if one else sorted(p for p in folder.iterdir() if (p / "config.json").exists()):
         f = RunFolder(path)
         try:
             meta = _read_json(path / "config.json")
@@ -157,20 +157,38 @@ def _claim(out: Path, paths: list[Path]) -> None:
 
 
 def merge_runs(folders: list[Path]) -> tuple[list[dict], list[str]]:
-    """The finished runs of several folders as one report, refusing two runs of one cell."""
-    runs, unfinished, seen = [], [], {}
+    """The finished runs of several folders as one report; runs of one cell each get a row of their own."""
+    runs, unfinished = [], []
     for folder in folders:
         found, late = load_runs(folder)
         unfinished += [str(folder / name) for name in late] if len(folders) > 1 else late
-        for r in found:
-            cell = (r["cell"]["table"], r["cell"]["row"], r["cell"]["column"])
-            if cell in seen:
-                raise ReportError(f"folder: {seen[cell]} and {r['folder'].path} are both {cell[1]} on {cell[2]}; "
-                                  "a report holds one run per cell: pass only one of them")
-            seen[cell] = r["folder"].path
-            runs.append(r)
+        runs += found
+    _name_sweeps(runs)
     runs.sort(key=lambda r: (r["cell"]["table"] or 0, r["cell"].get("index", 0), r["name"]))
     return runs, unfinished
+
+
+def _flat(config: dict, prefix: str = "") -> dict[str, Any]:
+    out = {}
+    for key, value in config.items():
+        out.update(_flat(value, f"{prefix}{key}.") if isinstance(value, dict) else {prefix + key: value})
+    return out
+
+
+def _name_sweeps(runs: list[dict]) -> None:
+    """Runs of one cell (a flag swept, or one configuration run twice) are each named in their row by their
+    run name (with its parent folder where two share one) and the config fields on which they differ."""
+    cells: dict[tuple, list[dict]] = {}
+    for r in runs:
+        cells.setdefault((r["cell"]["table"], r["cell"]["row"], r["cell"]["column"], r["cell"]["setting"]), []).append(r)
+    for group in (g for g in cells.values() if len(g) > 1):
+        flat = [_flat(r["config"]) for r in group]
+        fields = sorted(k for k in set().union(*flat) if len({repr(f.get(k)) for f in flat}) > 1)
+        names = [r["name"] for r in group]
+        for r, config in zip(group, flat):
+            name = r["name"] if names.count(r["name"]) == 1 else f"{r['folder'].path.parent.name}/{r['name']}"
+            what = ", ".join(f"{k}={config.get(k)}" for k in fields)
+            r["cell"] = {**r["cell"], "row": f"{r['cell']['row']} ({name}{': ' + what if what else ''})"}
 
 
 def _table_lines(table, members: list[dict], with_iqm: bool) -> list[str]:

@@ -78,16 +78,31 @@ def test_report_merges_folders_and_compares_each_variant_with_its_baseline(tmp_p
     assert len((out / "report.csv").read_text().splitlines()) == 6
 
 
-def test_report_refuses_two_runs_of_one_cell_and_a_run_folder_in_one_line(tmp_path, capsys):
-    _run(tmp_path / "a" / "qavg", "QAvg", [1.0, 2.0])
-    _run(tmp_path / "b" / "qavg", "QAvg", [3.0, 4.0])
-    assert main(["report", str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(tmp_path / "r")]) == 2
-    err = capsys.readouterr().err
-    assert "are both QAvg on pendulum" in err and err.count("\n") == 1
-    assert main(["report", str(tmp_path / "a" / "qavg")]) == 2
-    err = capsys.readouterr().err
-    assert f"is one run's folder; pass the folder that holds it ({tmp_path / 'a'})" in err
-    assert not (tmp_path / "r").exists() and not (tmp_path / "a" / "qavg" / "report.md").exists()
+def test_a_sweep_reports_each_run_named_by_what_differs_and_pairs_within_its_settings(tmp_path, capsys):
+    """Two `--name keep` runs of QAvg that differ in --td3.hidden (the CLI names the second keep-1), each with
+    its Ours+QAvg: one row per run, named by its run name and the flags where it differs from the others;
+    each Ours+QAvg compared with the QAvg of its own width. A run's own folder makes a report of it."""
+    base = [float(v) for v in range(10)]
+    for name, hidden, gain in (("keep", 16, 50), ("keep-1", 32, -50)):
+        _run(tmp_path / "a" / name, "QAvg", base, td3={"hidden": hidden})
+        _run(tmp_path / "a" / f"ours-{name}", "Ours+QAvg", [v + gain for v in base], td3={"hidden": hidden})
+    assert main(["report", str(tmp_path / "a"), "--no-plots"]) == 0
+    md = (tmp_path / "a" / "report.md").read_text()
+    for row in ("QAvg (keep: td3.hidden=16)", "QAvg (keep-1: td3.hidden=32)", "Ours+QAvg (ours-keep: td3.hidden=16)",
+                "Ours+QAvg (ours-keep-1: td3.hidden=32)"):
+        assert f"| {row} |" in md, row
+    verdicts = {(r["variant"], r["baseline"]): r["verdict"] for r in csv.DictReader((tmp_path / "a" / "comparisons.csv").open())}
+    assert verdicts == {("Ours+QAvg (ours-keep: td3.hidden=16)", "QAvg (keep: td3.hidden=16)"): "better",
+                        ("Ours+QAvg (ours-keep-1: td3.hidden=32)", "QAvg (keep-1: td3.hidden=32)"): "worse"}
+    # the same configuration under one name in two folders: told apart by their folders
+    _run(tmp_path / "b" / "keep", "QAvg", base, td3={"hidden": 16})
+    assert main(["report", str(tmp_path / "a" / "keep"), str(tmp_path / "b"), "--out", str(tmp_path / "r"),
+                 "--no-plots"]) == 0
+    md = (tmp_path / "r" / "report.md").read_text()
+    assert "| QAvg (a/keep) |" in md and "| QAvg (b/keep) |" in md
+    assert main(["report", str(tmp_path / "b" / "keep"), "--no-plots"]) == 0  # one run's folder
+    assert "| QAvg |" in (tmp_path / "b" / "keep" / "report.md").read_text()
+    capsys.readouterr()
 
 
 def test_a_report_replaces_only_the_files_that_a_report_wrote(tmp_path, capsys):

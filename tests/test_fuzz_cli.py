@@ -227,7 +227,6 @@ ISSUE_CASES = {  # the cases that the hardening was asked for, each refused in i
     ("report", "damaged/summary-list"): "(summary.json: expected numbers final_return_mean, final_return_std",
     ("report", "damaged/metrics-text-round"): "(metrics.jsonl line 1: expected an object with round (integer >= 0)",
     ("report", "damaged/metrics-empty"): "(metrics.jsonl: expected one row per round and seed",
-    ("report", "runs/done"): "runs/done is one run's folder; pass the folder that holds it (runs)",
     ("run", "--td3.hidden", "100000000"): "td3.hidden: got 100000000; must be an integer in [1, 46340]",
     ("run", "--checkpoint-every", "-1"): "argument --checkpoint-every: expected an integer in [0, 2**31), got '-1'",
     ("run", "--devices", "0"): "argument --devices: expected an integer in [1, 2**31), got '0'",
