@@ -27,6 +27,7 @@ import subprocess
 import sys
 import threading
 import time
+from multiprocessing import AuthenticationError
 from multiprocessing.connection import Client, Listener
 from pathlib import Path
 from typing import Any, Callable
@@ -145,15 +146,20 @@ def connect(node: int, parent: int | None = None):
 def ask(node: int, request: dict, parent: int | None = None) -> dict:
     """`request` handled by node `node`'s worker (see `connect`)."""
     with contextlib.closing(connect(node, parent)) as conn:
-        conn.send(request)
-        reply = conn.recv()
+        try:
+            conn.send(request)
+            reply = conn.recv()
+        except (EOFError, OSError) as err:  # the worker died mid-message (killed, out of memory)
+            raise WorkerError(f"the worker of node {node} stopped while handling round {request['round'] + 1} "
+                              f"({type(err).__name__}); see {_paths(node)[3]}") from None
     if "error" in reply:
         raise WorkerError(reply["error"])
     return reply
 
 
-def _watch(parent: int, idle_s: float, last: list[float]) -> None:
-    """Ends the worker once `parent` is gone or no message came for `idle_s` seconds."""
+def _watch(parent: int, idle_s: float, last: list) -> None:
+    """Ends the worker once `parent` is gone, or when no message was handled for `idle_s` seconds (`last`:
+    [when the last one ended, whether one is under way])."""
     while True:
         time.sleep(1.0)
         try:
@@ -162,7 +168,7 @@ def _watch(parent: int, idle_s: float, last: list[float]) -> None:
             os._exit(0)
         except PermissionError:  # alive, another user's: cannot happen for our parent, so keep going
             pass
-        if time.monotonic() - last[0] > idle_s:
+        if not last[1] and time.monotonic() - last[0] > idle_s:
             os._exit(0)
 
 
@@ -170,23 +176,29 @@ def serve(sock: str, keyfile: str, parent: int) -> None:
     """The worker's loop: one message per connection, handled in turn."""
     compile_cache()
     states: dict[tuple[str, int], Any] = {}
-    last = [time.monotonic()]
+    last = [time.monotonic(), False]
     threading.Thread(target=_watch, args=(parent, float(os.environ.get("FDRL_WORKER_IDLE", 3600)), last),
                      daemon=True).start()
     with Listener(sock, family="AF_UNIX", authkey=Path(keyfile).read_bytes()) as listener:
         while True:
-            with contextlib.closing(listener.accept()) as conn:
+            try:
+                conn = listener.accept()
+            except (EOFError, OSError, AuthenticationError):  # a peer that left, or one without the key
+                continue
+            with contextlib.closing(conn):
                 try:
                     request = conn.recv()
                 except (EOFError, OSError):  # a peer that left without a request
                     continue
+                last[1] = True
                 try:
                     reply = handle(request, lambda: states)
                 except (Exception, SystemExit) as err:  # the ClientApp raises it; Flower reports the client failed
                     reply = {"error": f"{type(err).__name__}: {err}"}
-                conn.send(reply)
+                with contextlib.suppress(OSError):  # a ClientApp that is gone: its node learns it from Flower
+                    conn.send(reply)
             _forget_old_runs(states)
-            last[0] = time.monotonic()
+            last[0], last[1] = time.monotonic(), False
 
 
 def _forget_old_runs(states: dict) -> None:
