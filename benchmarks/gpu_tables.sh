@@ -1,0 +1,93 @@
+#!/usr/bin/env bash
+# The paper's tables re-run for RESULTS.md's verdict tables, from the repository root on a GPU machine:
+#   bash benchmarks/gpu_tables.sh PART LIMIT
+# PART:
+#   gym     Tables 2 to 5 on CartPole and Pendulum: 10 seeds a cell, the paper's schedule (500 rounds), one
+#           process per table
+#   box2d   Table 2 on LunarLander and BipedalWalkerHardcore, 10 seeds: stepped on the host by gymnasium, so
+#           no checkpoints; a cell that does not finish within LIMIT starts over at the next call
+#   mujoco  Table 1 on halfcheetah and hopper, psi 0, 1 and 3 (one program per method and task), 5 seeds,
+#           20 rounds x 10,000 steps (--scale 0.2) on MuJoCo C; one process per method family (QAvg, FRL,
+#           AFedPG, each with its Ours+X)
+#   mujoco-rest  the same on walker2d, ant and humanoid, as far as the GPU time goes
+#   report  `fdrl report --iqm` of every table folder, with the paired verdicts
+# Every run is checkpointed each few rounds under runs/tables/ and resumed there by the next call of its
+# part (`--resume`; finished cells are skipped), each process under `timeout LIMIT` (its SIGTERM lets a
+# run finish its round and checkpoint), so a part is called again until its cells are done. What the
+# report needs (no checkpoints) is packed into $OUT/tables-PART.tgz. SMALL=1 shrinks every part to a few
+# rounds, 2 seeds and one method, to check the script on a CPU.
+set -uo pipefail
+part=${1:?part: gym, box2d, mujoco, mujoco-rest or report}
+limit=${2:?LIMIT: seconds for each process of this call}
+out=${OUT:-tables-out}  # gets one file: the tarball
+root=runs/tables
+logs=$root/logs
+mkdir -p "$out" "$logs"
+fdrl=${FDRL:-fdrl}
+export PYTHONUNBUFFERED=1
+nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null || true
+if [[ -n ${SMALL:-} ]]; then
+  gym_seeds=2 mj_seeds=2 gym_scale=0.004 mj_scale=0.01 only_method=-qavg ckpt=1
+else
+  gym_seeds=10 mj_seeds=5 gym_scale=1 mj_scale=0.2 only_method="" ckpt=5
+fi
+
+table() {  # table N NAME LIMIT ARGS...: one `fdrl table` process, resumed where it stopped, logged
+  local n=$1 name=$2 limit=$3
+  shift 3
+  timeout -k 180 "$limit" $fdrl table "$n" --out "$root/t$n" --no-progress "$@" >> "$logs/$name.log" 2>&1
+  echo "   $name rc $? $(ls "$root/t$n"/*/summary.json 2>/dev/null | wc -l) cells finished in $root/t$n"
+}
+
+mujoco() {  # mujoco TASK...: Table 1's cells of these tasks, one process per method family
+  export XLA_PYTHON_CLIENT_MEM_FRACTION=0.3  # three processes on one card
+  local family task only
+  for family in qavg frl afedpg; do
+    [[ -n $only_method && -$family != "$only_method" ]] && continue
+    only=""
+    for task in "$@"; do only+="${only:+,}t1-$task-*$family-*"; done
+    table 1 "t1-$family" "$limit" --only "$only" --seeds "$mj_seeds" --scale "$mj_scale" --resume \
+      --checkpoint-every "$ckpt" &
+  done
+  wait
+}
+
+box2d() {  # box2d TASK: its first unfinished Table 2 cell, from its start (a host task keeps no checkpoint)
+  local cell
+  for cell in $(${PYTHON:-python3} -c "from experiments.presets import table_cells
+print(' '.join(c.name for c in table_cells(2) if c.config.task == '$1'))"); do
+    [[ -f $root/t2/$cell/summary.json || ( -n $only_method && $cell != *-sccd ) ]] && continue
+    table 2 "$cell" "$limit" --only "$cell" --seeds "$gym_seeds" --scale "$gym_scale" --force
+    return
+  done
+}
+
+case $part in
+  gym)
+    export XLA_PYTHON_CLIENT_MEM_FRACTION=0.2  # four processes on one card
+    for n in 2 3 4 5; do
+      only="cartpole,pendulum"
+      [[ -n $only_method ]] && only="t$n-pendulum-ours+sccd*"
+      table "$n" "t$n" "$limit" --only "$only" --seeds "$gym_seeds" --scale "$gym_scale" --resume \
+        --checkpoint-every "$((ckpt * 10))" &
+    done
+    wait
+    ;;
+  box2d)
+    export XLA_PYTHON_CLIENT_MEM_FRACTION=0.45  # two processes on one card
+    for task in lunarlander bipedalwalkerhardcore; do box2d "$task" & done
+    wait
+    ;;
+  mujoco) mujoco halfcheetah hopper ;;
+  mujoco-rest) mujoco walker2d ant humanoid ;;
+  report)
+    for dir in "$root"/t*/; do
+      ls "$dir"*/summary.json > /dev/null 2>&1 || continue
+      $fdrl report "$dir" --iqm > "$dir/report.log" 2>&1 || cat "$dir/report.log"
+      grep -A40 "Paired comparisons" "$dir/report.md" 2>/dev/null | head -45
+    done
+    ;;
+  *) echo "part: got $part; allowed: gym, box2d, mujoco, mujoco-rest, report"; exit 2 ;;
+esac
+(cd "$root" && find . -maxdepth 3 -type f \( -name "*.json" -o -name "*.jsonl" -o -name "*.md" -o -name "*.csv" \
+  -o -name "*.png" -o -name "*.log" \) -print0 | tar --null -czf - -T -) > "$out/tables-$part.tgz"
