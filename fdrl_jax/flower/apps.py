@@ -219,8 +219,8 @@ def server_main(grid: Grid, context: Context) -> None:
     round in OUT/metrics.jsonl (each client's evaluation return, bytes per client dense, sparse and as
     sent, the round's wall time), the server's state after each committed round in OUT/server.npz (what
     `resume = true` continues from), and the final server state and global payload in OUT/global.npz."""
-    from fdrl_jax.flower.codec import encode
-    from fdrl_jax.flower.continuation import ServerCheckpoint, save_server
+    from fdrl_jax.flower.codec import encode_parts
+    from fdrl_jax.flower.continuation import ServerCheckpoint, save_arrays, save_server
     from fdrl_jax.flower.exchange import serve
     from fdrl_jax.flower.roles import make_server_role
     from fdrl_jax.flower.worker import compile_cache
@@ -254,9 +254,7 @@ def server_main(grid: Grid, context: Context) -> None:
         print(f"fdrl flower: error: {err}", flush=True)
         raise
     status.write_text(json.dumps({"status": "finished", "rounds": config.rounds}) + "\n")
-    final = {**{f"global/{n}": a for n, a in encode(global_payload).items()},
-             **{f"server/{n}": a for n, a in encode(server).items()}}
-    np.savez(out / "global.npz", **final)
+    save_arrays(out / "global.npz", encode_parts({"global": global_payload, "server": server}))
 
 
 def _continued(out: Path, role, flags: str, resume: bool) -> tuple[tuple | None, str]:

@@ -139,6 +139,17 @@ def _check(name: str, x: np.ndarray, like: Any) -> np.ndarray:
     return x.astype(like.dtype)
 
 
+def encode_parts(parts: dict[str, Any], sparse: bool = False) -> dict[str, np.ndarray]:
+    """Several trees as one set of arrays, each name behind its part's: {"global": tree} -> {"global/<leaf>"}."""
+    return {f"{part}{SEP}{n}": a for part, tree in parts.items() for n, a in encode(tree, sparse).items()}
+
+
+def part_of(arrays: dict[str, np.ndarray], part: str) -> dict[str, np.ndarray]:
+    """The arrays of one part of `encode_parts`'s, named as `encode` names them."""
+    prefix = part + SEP
+    return {n[len(prefix):]: a for n, a in arrays.items() if n.startswith(prefix)}
+
+
 def decode(arrays: dict[str, np.ndarray], like: Any) -> Any:
     """The tree of `like`'s structure, shapes and dtypes (arrays or `jax.ShapeDtypeStruct`s) from
     `encode`'s arrays; raises CodecError naming the first array that is missing, extra or misshapen."""

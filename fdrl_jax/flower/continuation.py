@@ -24,7 +24,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from fdrl_jax.flower.codec import decode, encode
+from fdrl_jax.flower.codec import decode, encode_parts, part_of
 
 SERVER_FILE = "server.npz"
 KEEP_ROUNDS = 2
@@ -57,15 +57,10 @@ def save_arrays(path: Path, arrays: dict[str, np.ndarray]) -> None:
 
 
 def save_server(out: Path, state: ServerCheckpoint, flags: str) -> None:
-    arrays = {**{f"global/{n}": a for n, a in encode(state.global_payload).items()},
-              **{f"server/{n}": a for n, a in encode(state.server).items()},
+    arrays = {**encode_parts({"global": state.global_payload, "server": state.server}),
               "meta": np.array(json.dumps({"next_round": state.next_round, "row": state.row,
                                            "run_id": state.run_id, "flags": flags}))}
     save_arrays(out / SERVER_FILE, arrays)
-
-
-def _strip(arrays: dict, prefix: str) -> dict:
-    return {n[len(prefix):]: a for n, a in arrays.items() if n.startswith(prefix)}
 
 
 def load_server(out: Path, server_like: Any, global_like: dict, flags: str) -> ServerCheckpoint:
@@ -75,8 +70,8 @@ def load_server(out: Path, server_like: Any, global_like: dict, flags: str) -> S
         with np.load(path, allow_pickle=False) as f:
             arrays = dict(f)
         meta = json.loads(str(arrays.pop("meta")))
-        server = decode(_strip(arrays, "server/"), server_like)
-        global_payload = decode(_strip(arrays, "global/"), global_like)
+        server = decode(part_of(arrays, "server"), server_like)
+        global_payload = decode(part_of(arrays, "global"), global_like)
     except (OSError, ValueError, KeyError) as err:
         raise ContinuationError(f"{path} cannot be read ({type(err).__name__}: {err})") from None
     if meta["flags"] != flags:

@@ -18,7 +18,7 @@ from typing import Any, Callable, NamedTuple
 import jax
 import numpy as np
 
-from fdrl_jax.flower.codec import decode, encode, host_array, is_key, named_leaves, wire_bytes
+from fdrl_jax.flower.codec import decode, encode, encode_parts, host_array, is_key, named_leaves, part_of, wire_bytes
 from fdrl_jax.flower.roles import ClientRole, ServerRole, payload_sizes
 
 
@@ -41,7 +41,7 @@ class Broadcast(NamedTuple):
 def broadcast(global_payload: dict, server: Any, sparse: bool) -> Broadcast:
     """`global_payload` encoded (sparse under ST) and `server` dense, each leaf of `server` that equals
     a leaf of the global payload sent as an alias of it (QAvg's server holds the global model itself)."""
-    arrays = {f"global/{n}": a for n, a in encode(global_payload, sparse).items()}
+    arrays = encode_parts({"global": global_payload}, sparse)
     sent = {n: host_array(x) for n, x in named_leaves(global_payload).items()}
     aliases, rest = {}, {}
     for name, leaf in named_leaves(server).items():
@@ -52,33 +52,28 @@ def broadcast(global_payload: dict, server: Any, sparse: bool) -> Broadcast:
             aliases[name] = same
         else:
             rest[name] = leaf
-    arrays.update({f"server/{n}": a for n, a in encode(rest).items()})
+    arrays.update(encode_parts({"server": rest}))
     return Broadcast(arrays, aliases)
-
-
-def _strip(arrays: dict, prefix: str) -> dict:
-    return {n[len(prefix):]: a for n, a in arrays.items() if n.startswith(prefix)}
 
 
 def read_broadcast(message: Broadcast, global_like: dict, server_like: Any) -> tuple[dict, Any]:
     """(global payload, server state) from a `broadcast`, rebuilt on the shapes of the two templates."""
-    global_payload = decode(_strip(message.arrays, "global/"), global_like)
+    global_payload = decode(part_of(message.arrays, "global"), global_like)
     adopted = named_leaves(global_payload)
     template = named_leaves(server_like)
-    rest = decode(_strip(message.arrays, "server/"), {n: t for n, t in template.items() if n not in message.aliases})
+    rest = decode(part_of(message.arrays, "server"), {n: t for n, t in template.items() if n not in message.aliases})
     leaves = [adopted[message.aliases[n]].astype(t.dtype) if n in message.aliases else rest[n]
               for n, t in template.items()]
     return global_payload, jax.tree.unflatten(jax.tree.structure(server_like), leaves)
 
 
 def _saved(client: Any, server: Any, run_key: jax.Array) -> dict[str, np.ndarray]:
-    return {**{f"client/{n}": a for n, a in encode(client).items()},
-            **{f"server/{n}": a for n, a in encode(server).items()}, **encode({"run": run_key})}
+    return {**encode_parts({"client": client, "server": server}), **encode({"run": run_key})}
 
 
 def _restore(role: ClientRole, saved: dict) -> tuple[Any, Any, jax.Array]:
-    client = decode(_strip(saved, "client/"), role.client_like)
-    server = decode(_strip(saved, "server/"), role.server_like)
+    client = decode(part_of(saved, "client"), role.client_like)
+    server = decode(part_of(saved, "server"), role.server_like)
     key_like = jax.eval_shape(lambda: jax.random.key(0))
     return client, server, decode({"run#key": saved["run#key"]}, {"run": key_like})["run"]
 
