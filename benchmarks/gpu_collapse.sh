@@ -3,9 +3,9 @@
 # repository root on a GPU machine:
 #   bash benchmarks/gpu_collapse.sh PART LIMIT [TASK]
 # PART:
-#   diagnose  one piece changed at a time: QAvg, ST+QAvg, AM+QAvg, Ours+QAvg, and Ours+QAvg without
-#             drop/grow, with the mean over holders, with a tenth of AM's step size, with the literal L1
-#             and with the auxiliary model aggregated; 5 clients x 2 seeds, DROUNDS rounds; every
+#   diagnose  one piece changed at a time, under AM's raw step: QAvg, ST+QAvg, AM+QAvg, Ours+QAvg, and
+#             Ours+QAvg without drop/grow, with the mean over holders, with a tenth of AM's step size, with
+#             the literal L1 and with the auxiliary model aggregated; 5 clients x 2 seeds, DROUNDS rounds; every
 #             diagnostic on (nine processes: a part for several calls)
 #   screen    the step AM takes: Ours+QAvg with the normalized step at a tenth of the learning rate on
 #             halfcheetah and hopper, at the learning rate on halfcheetah, and hopper's QAvg beside them
@@ -59,7 +59,7 @@ pack() {  # the runs' records (no checkpoints), the logs and the reports, in one
 case $part in
   diagnose)
     export XLA_PYTHON_CLIENT_MEM_FRACTION=0.1  # nine processes on one card
-    d=(--diagnose-returns)
+    d=(--diagnose-returns --aux.step raw)  # the step the diagnosis found growing with Q (RESULTS.md)
     one QAvg "$seeds" "$drounds" --method QAvg "${d[@]}" &
     one ST+QAvg "$seeds" "$drounds" --method ST+QAvg "${d[@]}" &
     one AM+QAvg "$seeds" "$drounds" --method AM+QAvg "${d[@]}" &

@@ -62,16 +62,17 @@ class AuxConfig:
     """Auxiliary model (AM), paper Eq. 4-9, docs/design.md §2.2. Active only when the run's `am` switch is on."""
 
     lr: float = 3e-4
-    # alpha_aux of the differentiable actor step; None = AUX_STEP_FRACTION[step] x the actor's lr: a tenth for
-    # the raw step, a gradient of a value of the return's scale that the lr itself makes dominate the
-    # actor's update; the lr itself ("alpha is the learning rate") for the normalized and adam steps
+    # alpha_aux of the differentiable actor step; None = AUX_STEP_FRACTION[step] x the actor's lr: the lr
+    # itself ("alpha is the learning rate") for the normalized and adam steps; a tenth for the raw step, a
+    # gradient of a value of the return's scale that the lr itself makes dominate the actor's update
     # (docs/design.md §2.2, RESULTS.md)
     step_size: float | None = None
     l1: str = "td"  # td (aux model's own TD loss) | literal (Eq. 7 as printed: zero gradient for the aux model)
     # the auxiliary step: raw (the gradient of L_a = mean theta-hat) | normalized (the gradient of
-    # L_a / mean |theta-hat|, free of the return's scale) | adam (L_a's gradient scaled as the actor's Adam
-    # scales its own, by 1 / (sqrt(nu-hat) + eps) of the actor's second moment)
-    step: str = "raw"
+    # L_a / mean |theta-hat|, free of the return's scale; the default, as the raw step grows with Q until
+    # the global model collapses) | adam (L_a's gradient scaled as the actor's Adam scales its own, by
+    # 1 / (sqrt(nu-hat) + eps) of the actor's second moment)
+    step: str = "normalized"
     # the auxiliary model: aggregate (uploaded, averaged and pruned with the global model, as the paper counts
     # it in each client's communication) | local (never leaves its client); FRD shares no weights: local
     share: str = "local"

@@ -171,8 +171,8 @@ def test_bare_method_is_the_plain_baseline_and_switches_compose():
 def test_task_defaults_resolved():
     c = validate(Config())
     assert c.rounds == 60 and c.td3.gamma == 0.98 and c.td3.actor_lr == 1e-3 and c.td3.warmup_steps == 1000
-    assert c.aux.step == "raw" and c.aux.step_size == pytest.approx(1e-4)  # a tenth of the actor's lr unless set
-    assert validate(Config(aux=AuxConfig(step="normalized"))).aux.step_size == 1e-3  # the lr itself
+    assert c.aux.step == "normalized" and c.aux.step_size == 1e-3  # the actor's lr unless set
+    assert validate(Config(aux=AuxConfig(step="raw"))).aux.step_size == pytest.approx(1e-4)  # a tenth of it
     c = validate(Config(task="cartpole", rounds=7))
     assert c.rounds == 7
 
