@@ -10,7 +10,8 @@
 #           20 rounds x 10,000 steps (--scale 0.2) on MuJoCo C; one process per method family (QAvg, FRL,
 #           AFedPG, each with its Ours+X)
 #   mujoco-rest  the same on walker2d, ant and humanoid, as far as the GPU time goes
-#   report  `fdrl report --iqm` of every table folder, with the paired verdicts
+#   report  `fdrl report --iqm` of every table folder, with the paired verdicts, and of all of them merged
+#           into runs/tables/all (the paper's claims read table by table, experiments/verdicts.py)
 # Every run is checkpointed each few rounds under runs/tables/ and resumed there by the next call of its
 # part (`--resume`; finished cells are skipped), each process under `timeout LIMIT` (its SIGTERM lets a
 # run finish its round and checkpoint), so a part is called again until its cells are done. What the
@@ -86,6 +87,11 @@ case $part in
       $fdrl report "$dir" --iqm > "$dir/report.log" 2>&1 || cat "$dir/report.log"
       grep -A40 "Paired comparisons" "$dir/report.md" 2>/dev/null | head -45
     done
+    tables=("$root"/t*/)  # merged: Table 3's X is Table 2's run, and the claims read across tables
+    if ls "$root"/t*/*/summary.json > /dev/null 2>&1; then
+      $fdrl report "${tables[@]}" --out "$root/all" --iqm > "$logs/report-all.log" 2>&1 || cat "$logs/report-all.log"
+      sed -n '/^## Against the paper/,$p' "$root/all/report.md" | grep -E "^### |claims?:"
+    fi
     ;;
   *) echo "part: got $part; allowed: gym, box2d, mujoco, mujoco-rest, report"; exit 2 ;;
 esac

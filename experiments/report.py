@@ -3,9 +3,10 @@ paired comparisons, curves and (optionally) IQMs.
 
 Writes `report.md` (one table per paper table, or one for runs outside the presets: mean ± std over seeds
 of the final return, the paper's value beside it; then each ST+X, AM+X and Ours+X against X, as
-`experiments/compare.py` computes it), `report.csv` (one line per run), `comparisons.csv` (one line per
-pair), one learning-curve plot per table and task (`curves-<table>-<task>.png`: mean over seeds with a
-± std band) and one plot per round diagnostic that the runs recorded (`diag-<name>-<table>-<task>.png`,
+`experiments/compare.py` computes it; then the paper's claims table by table, `experiments/verdicts.py`),
+`report.csv` (one line per run), `comparisons.csv` (one line per pair), `verdicts.csv` (one per claim),
+one learning-curve plot per table and task (`curves-<table>-<task>.png`: mean over seeds with a ± std
+band) and one plot per round diagnostic that the runs recorded (`diag-<name>-<table>-<task>.png`,
 `experiments/report_figures.py`). With `iqm`, the interquartile mean over seeds and its 95% bootstrap
 interval (rliable's point estimate; seeds resampled with replacement) are added to both files.
 """
@@ -22,6 +23,8 @@ from experiments.compare import Comparison, comparisons, markdown
 from experiments.presets import TITLES
 from experiments.report_figures import figure_paths, write_figures
 from experiments.run_folder import RunFolder, write_text
+from experiments.verdicts import Claim, claims
+from experiments.verdicts import markdown as claims_markdown
 
 
 class ReportError(ValueError):
@@ -235,10 +238,10 @@ def _write_csv(path: Path, runs: list[dict], with_iqm: bool) -> None:
                        + (list(r["iqm"]) if with_iqm else []))
 
 
-def _write_comparisons(path: Path, rows: list[Comparison]) -> None:
+def _write_rows(path: Path, rows: list[Comparison] | list[Claim], fields: tuple[str, ...]) -> None:
     with path.open("w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(Comparison._fields)
+        w.writerow(fields)
         w.writerows(rows)
 
 
@@ -253,12 +256,13 @@ def write_report(folders, out: str | Path | None = None, with_iqm: bool = False,
         raise ReportError(f"folder: no finished run under {', '.join(map(str, folders))} "
                           "(a run is finished once its summary.json exists)")
     out = Path(out) if out else folders[0]
-    md, path_csv, path_cmp = out / "report.md", out / "report.csv", out / "comparisons.csv"
+    md, path_csv, path_cmp, path_claims = (out / n for n in ("report.md", "report.csv", "comparisons.csv",
+                                                             "verdicts.csv"))
     tables = list(dict.fromkeys(r["cell"]["table"] for r in runs))
     members_of = {t: [r for r in runs if r["cell"]["table"] == t] for t in tables}
     figures = [p for t in tables for p in figure_paths(members_of[t], _table_key(t), out)] if plots else []
     out.mkdir(parents=True, exist_ok=True)
-    _claim(out, [md, path_csv, path_cmp, *figures])
+    _claim(out, [md, path_csv, path_cmp, path_claims, *figures])
     if with_iqm:
         for r in runs:
             seeds = r["summary"]["final_return_seeds"]
@@ -270,9 +274,12 @@ def write_report(folders, out: str | Path | None = None, with_iqm: bool = False,
             written += write_figures(members_of[table], _table_key(table), out)
     rows, notes = comparisons(runs)
     lines += markdown(rows, notes)
+    held, held_notes = claims(runs)
+    lines += claims_markdown(held, held_notes, runs, TITLES)
     if unfinished:
         lines += [f"Unfinished (no summary yet): {', '.join(unfinished)}", ""]
     md.write_text("\n".join(lines))
     _write_csv(path_csv, runs, with_iqm)
-    _write_comparisons(path_cmp, rows)
-    return [md, path_csv, path_cmp, *written]
+    _write_rows(path_cmp, rows, Comparison._fields)
+    _write_rows(path_claims, held, Claim._fields)
+    return [md, path_csv, path_cmp, path_claims, *written]
