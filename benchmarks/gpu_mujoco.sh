@@ -5,7 +5,8 @@
 # pieces of a step at K = 5 on MuJoCo C for halfcheetah; a gym:ID task at K = 5 on its host path) or curve LIMIT (halfcheetah, psi = 0, QAvg and
 # Ours+QAvg side by side on the paper's schedule, 5 clients x 100 rounds x 10,000 steps, resumed from
 # runs/curve where an earlier call left it) or profile TASK... (where the env piece's time goes on MuJoCo C at
-# K = 5 and 500: benchmarks/profile_env.py's rows and a jax.profiler trace per K). Each step has its own limit (timeout's SIGTERM lets a run
+# K = 5 and 500: benchmarks/profile_env.py's rows with the traces' summary; the jax.profiler traces
+# themselves, tens of MB, go to TRACES, default runs/traces). Each step has its own limit (timeout's SIGTERM lets a run
 # finish its round and checkpoint). SMALL=1 shrinks every size, to check the script on a CPU.
 set -uo pipefail
 part=${1:?part: bench TASK..., curve LIMIT or profile TASK...}
@@ -73,7 +74,7 @@ case $part in
     for task in "$@"; do
       echo "== profile $task (limit ${LIMIT_PROFILE:-240} s)"
       timeout -k 10 "${LIMIT_PROFILE:-240}" ${PYTHON:-python3} benchmarks/profile_env.py --task "$task" \
-        --batches "$k1,$k2" --steps "$steps" --trace "$out/traces" --out "$out/profile-$task.json" 2>&1 | quiet
+        --batches "$k1,$k2" --steps "$steps" --trace "${TRACES:-runs/traces}" --out "$out/profile-$task.json" 2>&1 | quiet
     done
     ;;
   *) echo "part: got $part; allowed: bench TASK..., curve LIMIT, profile TASK..."; exit 2 ;;

@@ -3,8 +3,9 @@
 - `env`: the env piece as `fdrl bench --pieces` times it (DynamicEnv.step of every client, sharing one
   reset conditional as the round's clients do, looped in one jitted call with its carry donated), and
   `reset_every_step` the same with every client resetting at every step (selected where done);
-- `callback`: a `jax.pure_callback` of the pipeline's shapes and vmap method whose host function only
-  makes its outputs: the transfers both ways and the callback's own latency, no physics;
+- `callback`: the pipeline's host call (`envs.host_call`) of its shapes and vmap method, whose host
+  function only makes its outputs: the transfers both ways and the call's own latency, no physics;
+  `callback_pure` the same through `jax.pure_callback`, which wraps every argument as a JAX array;
 - `callback_packed`: the same with one packed uint32 buffer each way instead of four arrays;
 - `physics`: HostPhysics.step called from NumPy on K slots (MuJoCo C and the thread pool, no JAX), and
   `physics_1_thread` the same on one thread;
@@ -29,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs import make_env
+from envs.host_call import host_call
 from envs.mujoco_host import HostPhysics, host_env, host_model
 from experiments.bench_pieces import loop_seconds, trace_lines
 from fdrl_jax.config import EnvConfig
@@ -52,8 +54,14 @@ def env_ms(task: str, clients: int, steps: int, repeats: int, trace: Path | None
     return _loop_ms(step, env.reset(key, centre), clients, steps, repeats, trace)
 
 
-def callback_ms(physics: HostPhysics, act_dim: int, clients: int, steps: int, repeats: int) -> float:
-    """The pipeline's callback with the physics taken out: same shapes in and out, same vmap method."""
+def _pure_callback(host, shapes, *args):
+    return jax.pure_callback(host, shapes, *args, vmap_method="broadcast_all")
+
+
+def callback_ms(physics: HostPhysics, act_dim: int, clients: int, steps: int, repeats: int,
+                call=host_call) -> float:
+    """The pipeline's host call with the physics taken out: same shapes in and out, same vmap method;
+    `call`: the pipeline's (`envs.host_call`) or `jax.pure_callback` (`_pure_callback`)."""
     m = physics.model
     shapes = (jax.ShapeDtypeStruct((2 * physics.nstate,), jnp.uint32),
               *(jax.ShapeDtypeStruct((n,), jnp.float32) for n in (m.nq, m.nv, m.nsensordata)))
@@ -64,8 +72,7 @@ def callback_ms(physics: HostPhysics, act_dim: int, clients: int, steps: int, re
 
     def step(carry):
         bits, ctrl = carry
-        out = jax.pure_callback(host, shapes, bits, ctrl, jnp.float32(1), jnp.float32(1),
-                                vmap_method="broadcast_all")
+        out = call(host, shapes, bits, ctrl, jnp.float32(1), jnp.float32(1))
         return out[0], ctrl + out[1][0]  # every output feeds the next call, as the env's do
 
     carry = (jnp.zeros((2 * physics.nstate,), jnp.uint32), jnp.zeros((act_dim,), jnp.float32))
@@ -83,12 +90,12 @@ def callback_packed_ms(physics: HostPhysics, act_dim: int, clients: int, steps: 
     def host(packed):
         out = np.zeros(np.shape(packed)[:-1] + (size,), np.uint32)
         out[..., :n_bits] = packed[..., :n_bits]
-        return out
+        return (out,)
 
     def step(carry):
         bits, ctrl = carry
         packed = jnp.concatenate([bits, as_bits(ctrl), as_bits(jnp.ones(2))])
-        out = jax.pure_callback(host, shape, packed, vmap_method="broadcast_all")
+        out = host_call(host, (shape,), packed)[0]
         return out[:n_bits], ctrl + jax.lax.bitcast_convert_type(out[n_bits], jnp.float32)
 
     carry = (jnp.zeros((n_bits,), jnp.uint32), jnp.zeros((act_dim,), jnp.float32))
@@ -117,6 +124,7 @@ def profile(task: str, clients: int, steps: int, repeats: int, trace: Path | Non
     row["reset_every_step_ms"] = env_ms(task, clients, steps, repeats, shared_reset=False)
     many, one = (HostPhysics(host_model(task), env._n_frames, threads) for threads in (None, 1))
     row["callback_ms"] = callback_ms(many, env.action_size, clients, steps, repeats)
+    row["callback_pure_ms"] = callback_ms(many, env.action_size, clients, steps, repeats, _pure_callback)
     row["callback_packed_ms"] = callback_packed_ms(many, env.action_size, clients, steps, repeats)
     row["physics_ms"] = physics_ms(many, clients, steps, repeats)
     row["physics_1_thread_ms"] = physics_ms(one, clients, steps, repeats)
@@ -155,7 +163,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{r['task']} K={k} on {r['device']}: env {r['env_ms']:.3f} ms/step = callback {r['callback_ms']:.3f}"
               f" + physics {r['physics_ms']:.3f} (1 thread {r['physics_1_thread_ms']:.3f}) + rest "
               f"{r['rest_ms']:.3f}; every client resetting at every step: {r['reset_every_step_ms']:.3f}; callback "
-              f"with one packed buffer each way: {r['callback_packed_ms']:.3f}", flush=True)
+              f"with one packed buffer each way: {r['callback_packed_ms']:.3f}; through jax.pure_callback: "
+              f"{r['callback_pure_ms']:.3f}", flush=True)
         if "trace" in r:
             show_trace(r["trace"])
         if args.out is not None:

@@ -4,8 +4,9 @@ One task, two physics engines: Brax's environment code (reset distribution, rewa
 termination) runs unchanged in JAX for both; this backend swaps only its physics pipeline
 (`pipeline_init`, `pipeline_step`) for MuJoCo's own C engine, called on the host.
 
-- **One host call per env step for the whole batch.** The pipeline is a `jax.pure_callback` with
-  `vmap_method="broadcast_all"`: under the runs and clients vmaps the host receives every client at once
+- **One host call per env step for the whole batch.** The pipeline is a pure host call
+  (`envs.host_call`: `jax.pure_callback` with `vmap_method="broadcast_all"`, less its re-wrapping of the
+  arguments as JAX arrays): under the runs and clients vmaps the host receives every client at once
   and steps them in native threads (`mujoco.mj_step` releases the GIL).
 - **Stateless as seen from JAX.** The float64 physics state (time, qpos, qvel, act and the solver's
   warm start: `state_spec()`) travels in the JAX state as its raw bits (uint32, twice its length), so the
@@ -34,6 +35,7 @@ import numpy as np
 from flax import struct
 
 from envs.brax_envs import brax_env, mujoco_warnings_logged
+from envs.host_call import host_call
 
 # Brax's model file of each task (brax/envs/assets), loaded as Brax loads it (bodies without joints fused)
 MODEL_FILES = {"halfcheetah": "half_cheetah.xml", "hopper": "hopper.xml", "walker2d": "walker2d.xml",
@@ -202,8 +204,7 @@ class HostPipeline:
 
     def _call(self, host_fn, cores, *args):
         scales = (self.params["mass"], self.params["friction"])
-        bits, q, qd, sensors = jax.pure_callback(_batched(host_fn, (*cores, 0, 0)), self._shapes, *args, *scales,
-                                                 vmap_method="broadcast_all")
+        bits, q, qd, sensors = host_call(_batched(host_fn, (*cores, 0, 0)), self._shapes, *args, *scales)
         return self._state(bits, q, qd, sensors)
 
     def _state(self, bits, q, qd, sensors):
