@@ -68,7 +68,7 @@ def verdict(low: float, high: float) -> str:
     return "better" if low > 0 else "worse" if high < 0 else "no difference at 95%"
 
 
-def _base_label(label: str) -> str | None:
+def base_label(label: str) -> str | None:
     """'Ours+QAvg' -> 'QAvg'; None for a plain baseline."""
     for prefix in VARIANTS:
         if label.startswith(prefix):
@@ -100,11 +100,11 @@ def pair_runs(runs: list[dict]) -> tuple[list[tuple[dict, dict]], list[str]]:
 
     baselines: dict[tuple, list[dict]] = {}
     for r in runs:
-        if _base_label(r["label"]) is None:
+        if base_label(r["label"]) is None:
             baselines.setdefault(key(r, r["label"]), []).append(r)
     pairs, notes = [], []
     for r in runs:
-        base = _base_label(r["label"])
+        base = base_label(r["label"])
         if base is None:
             continue
         candidates = baselines.get(key(r, base), [])

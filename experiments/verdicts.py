@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-from experiments.compare import VARIANTS, compare, schedule_difference, verdict
+from experiments.compare import base_label, compare, schedule_difference, verdict
 
 READINGS = ("reproduced", "contradicted", "inconclusive")
 RULE = ("A claim is reproduced where the paired verdict goes the paper's way at 95%, contradicted where it goes "
@@ -46,17 +46,10 @@ class Claim(NamedTuple):
     variant_iqm_high: float | None
 
 
-def _bare(label: str) -> str:
-    for prefix in VARIANTS:
-        if label.startswith(prefix):
-            return label[len(prefix):]
-    return label
-
-
 def _against(table: int, label: str, setting: str) -> list[tuple[tuple[int, ...], str, str]]:
     """What the paper holds a run of (table, label, setting) against: (tables to look in, label, setting)."""
-    x = _bare(label)
-    if label == x:
+    x = base_label(label)
+    if x is None:
         return []
     if table in (1, 2, 5):
         return [((table,), x, setting)] if label.startswith("Ours+") else []
@@ -68,8 +61,20 @@ def _against(table: int, label: str, setting: str) -> list[tuple[tuple[int, ...]
     return []
 
 
-def _index(runs: list[dict]) -> dict[tuple, dict]:
-    return {(r["cell"]["table"], r["cell"]["column"], r["label"], r["cell"]["setting"]): r for r in runs}
+def _index(runs: list[dict]) -> dict[tuple, list[dict]]:
+    """Runs by (table, task, label, setting): several where a flag was swept."""
+    out: dict[tuple, list[dict]] = {}
+    for r in runs:
+        out.setdefault((r["cell"]["table"], r["cell"]["column"], r["label"], r["cell"]["setting"]), []).append(r)
+    return out
+
+
+def _partner(y: dict, candidates: list[dict]) -> tuple[dict, list[str]]:
+    """Of the runs `y` may be held against, the one of its own settings; else the first and how it differs."""
+    for x in candidates:
+        if not schedule_difference(x["config"], y["config"]):
+            return x, []
+    return candidates[0], schedule_difference(candidates[0]["config"], y["config"])
 
 
 def _reading(paper_x: float, paper_y: float, said: str) -> str:
@@ -84,12 +89,15 @@ def claims(runs: list[dict]) -> tuple[list[Claim], list[str]]:
     for y in runs:
         table, task = y["cell"]["table"], y["cell"]["column"]
         for tables, label, setting in _against(table or 0, y["label"], y["cell"]["setting"]):
-            x = next((index[k] for t in tables if (k := (t, task, label, setting)) in index), None)
+            found = next((index[k] for t in tables if (k := (t, task, label, setting)) in index), None)
             where = f"Table {table}, {y['cell']['row']} on {task}"
-            if x is None:
+            if found is None:
                 notes.append(f"{where}: no run of {label}{f' ({setting})' if setting else ''} to hold it against")
-            elif differ := schedule_difference(x["config"], y["config"]):
-                notes.append(f"{where}: not held against {x['cell']['row']}, their settings differ in {', '.join(differ)}")
+                continue
+            x, differ = _partner(y, found)
+            if differ:
+                notes.append(f"{where}: not held against {x['cell']['row']}, their settings differ in "
+                             f"{', '.join(differ)}")
             elif not (x["cell"]["paper"] and y["cell"]["paper"]):
                 notes.append(f"{where}: the paper gives no figure for it or for {x['cell']['row']}")
             elif min(x["seeds"], y["seeds"]) < 2:
@@ -141,8 +149,9 @@ def markdown(rows: list[Claim], notes: list[str], runs: list[dict], titles: dict
     for table in sorted({c.table for c in rows}):
         mine = [c for c in rows if c.table == table]
         counts = ", ".join(f"{sum(c.reading == r for c in mine)} {r}" for r in READINGS)
+        budget = _budget([r for r in runs if r["cell"]["table"] == table])
         lines += [f"### {titles.get(table, f'Table {table}')}: {table_reading(mine)}", "",
-                  f"{len(mine)} claim{'s' * (len(mine) != 1)}: {counts}. Budget: {_budget([r for r in runs if r['cell']['table'] == table])}.",
+                  f"{len(mine)} claim{'s' * (len(mine) != 1)}: {counts}. Budget: {budget}.",
                   "", *_claim_table(mine, iqm), ""]
     return lines + [f"- {n}" for n in notes] + ([""] if notes else [])
 

@@ -12,14 +12,14 @@ from experiments.verdicts import table_reading
 BASE = [100.0 + 3 * i for i in range(10)]
 
 
-def _cell_run(root, table, task, label, setting, seeds, rounds=3):
+def _cell_run(root, table, task, label, setting, seeds, rounds=3, suffix="", **config):
     """A finished run folder of a preset cell, with the paper's figure as `fdrl table` records it."""
-    name = f"t{table}-{task}-{label.lower()}{'-' + setting.replace('=', '') if setting else ''}"
+    name = f"t{table}-{task}-{label.lower()}{'-' + setting.replace('=', '') if setting else ''}{suffix}"
     folder = root / name
     folder.mkdir(parents=True)
     paper = paper_results().get((table, task, label, setting))
     config = {"task": task, "method": label.split("+")[-1].lower(), "seeds": len(seeds), "rounds": rounds,
-              "clients": 5, "local_steps": 20}
+              "clients": 5, "local_steps": 20, **config}
     cell = {"table": table, "row": f"{label} ({setting})" if setting else label, "column": task,
             "setting": setting, "paper": list(paper) if paper else None}
     (folder / "config.json").write_text(json.dumps({"config": config, "label": label, "cell": cell}))
@@ -65,7 +65,8 @@ def test_each_table_holds_the_paper_s_pairs_and_reads_them_against_its_direction
     }
     md = (tmp_path / "runs" / "report.md").read_text()
     assert "### Table 2: Gym tasks: not reproduced" in md  # one each way
-    assert "### Table 3: ablation of ST and AM: reproduced" in md and "5 claims: 4 reproduced, 0 contradicted, 1 inconclusive" in md
+    assert "### Table 3: ablation of ST and AM: reproduced" in md
+    assert "5 claims: 4 reproduced, 0 contradicted, 1 inconclusive" in md
     assert "Budget: cartpole: 10 seeds, 5 clients, 3 rounds × 20 steps." in md
     # the paper's figures and ours, side by side: SCCD 148.15 in Table 2, Ours+SCCD 159.77 in Table 3
     ours = f"{np.mean(BASE):.2f} ± {np.std(BASE):.2f} → {np.mean(BASE) + 50:.2f} ± {np.std(BASE):.2f}"
@@ -73,6 +74,19 @@ def test_each_table_holds_the_paper_s_pairs_and_reads_them_against_its_direction
     assert "- Table 2, Ours+FRD on pendulum: no run of FRD to hold it against" in md
     assert ("- Table 4, Ours+SCCD (sparsity=0.9) on pendulum: not held against Ours+SCCD (sparsity=0.5), their "
             "settings differ in rounds") in md
+
+
+def test_in_a_sweep_each_claim_holds_the_run_of_its_own_settings(tmp_path, capsys):
+    for hidden, gain in ((16, 50), (32, -50)):
+        _cell_run(tmp_path, 2, "cartpole", "FRD", "", BASE, suffix=f"-h{hidden}", td3={"hidden": hidden})
+        _cell_run(tmp_path, 2, "cartpole", "Ours+FRD", "", _shifted(gain), suffix=f"-h{hidden}", td3={"hidden": hidden})
+    assert main(["report", str(tmp_path), "--no-plots"]) == 0
+    capsys.readouterr()
+    held = sorted((r["variant"], r["baseline"], r["reading"]) for r in csv.DictReader((tmp_path / "verdicts.csv").open()))
+    assert held == [("Ours+FRD (t2-cartpole-ours+frd-h16: td3.hidden=16)", "FRD (t2-cartpole-frd-h16: td3.hidden=16)",
+                     "reproduced"),
+                    ("Ours+FRD (t2-cartpole-ours+frd-h32: td3.hidden=32)", "FRD (t2-cartpole-frd-h32: td3.hidden=32)",
+                     "contradicted")]
 
 
 def test_a_table_is_reproduced_only_without_contradiction_and_with_half_its_claims():
