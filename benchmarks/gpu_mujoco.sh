@@ -6,10 +6,11 @@
 # Ours+QAvg side by side on the paper's schedule, 5 clients x 100 rounds x 10,000 steps, resumed from
 # runs/curve where an earlier call left it) or profile TASK... (where the env piece's time goes on MuJoCo C at
 # K = 5 and 500: benchmarks/profile_env.py's rows with the traces' summary; the jax.profiler traces
-# themselves, tens of MB, go to TRACES, default runs/traces). Each step has its own limit (timeout's SIGTERM lets a run
+# themselves, tens of MB, go to TRACES, default runs/traces) or hostcall TASK... (Ours+QAvg at K = 5, 1 and
+# 5 seeds, with the pipeline's host call and with FDRL_PURE_CALLBACK=1, alternated three times). Each step has its own limit (timeout's SIGTERM lets a run
 # finish its round and checkpoint). SMALL=1 shrinks every size, to check the script on a CPU.
 set -uo pipefail
-part=${1:?part: bench TASK..., curve LIMIT or profile TASK...}
+part=${1:?part: bench TASK..., hostcall TASK..., curve LIMIT or profile TASK...}
 shift
 out=${OUT:-bench-out}
 mkdir -p "$out"
@@ -70,6 +71,14 @@ case $part in
         -exec cp {} "$out/curve/$(basename "$run")/" \;
     done
     ;;
+  hostcall)  # the pipeline's host call against jax.pure_callback, alternated three times, on MuJoCo C
+    for task in "$@"; do
+      for i in 1 2 3; do
+        FDRL_PURE_CALLBACK=1 bench "$task-pure-$i" "${LIMIT_SMALL:-240}" "$task" "$k1" "1,$seeds" --backend mujoco
+        bench "$task-direct-$i" "${LIMIT_SMALL:-240}" "$task" "$k1" "1,$seeds" --backend mujoco
+      done
+    done
+    ;;
   profile)
     for task in "$@"; do
       echo "== profile $task (limit ${LIMIT_PROFILE:-240} s)"
@@ -77,5 +86,5 @@ case $part in
         --batches "$k1,$k2" --steps "$steps" --trace "${TRACES:-runs/traces}" --out "$out/profile-$task.json" 2>&1 | quiet
     done
     ;;
-  *) echo "part: got $part; allowed: bench TASK..., curve LIMIT, profile TASK..."; exit 2 ;;
+  *) echo "part: got $part; allowed: bench TASK..., hostcall TASK..., curve LIMIT, profile TASK..."; exit 2 ;;
 esac
