@@ -111,15 +111,22 @@ def pair_runs(runs: list[dict]) -> tuple[list[tuple[dict, dict]], list[str]]:
         if not candidates:
             notes.append(f"{r['cell']['row']} on {r['cell']['column']}: no {base} run to compare with")
             continue
-        # of a sweep's baselines, the one of the variant's own settings
-        same = [x for x in candidates if not schedule_difference(x["config"], r["config"])]
-        if not same:
-            x = candidates[0]
+        x, differ = partner(r, candidates)
+        if differ:
             notes.append(f"{r['cell']['row']} on {r['cell']['column']}: not compared with {x['cell']['row']}, "
-                         f"their settings differ in {', '.join(schedule_difference(x['config'], r['config']))}")
+                         f"their settings differ in {', '.join(differ)}")
             continue
-        pairs.append((same[0], r))
+        pairs.append((x, r))
     return pairs, notes
+
+
+def partner(run: dict, candidates: list[dict]) -> tuple[dict, list[str]]:
+    """Of the runs `run` may be compared with (a sweep's, say), the one of its own settings and no
+    difference; else the first and the fields on which it differs."""
+    for x in candidates:
+        if not schedule_difference(x["config"], run["config"]):
+            return x, []
+    return candidates[0], schedule_difference(candidates[0]["config"], run["config"])
 
 
 def comparisons(runs: list[dict]) -> tuple[list[Comparison], list[str]]:

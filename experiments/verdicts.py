@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-from experiments.compare import base_label, compare, schedule_difference, verdict
+from experiments.compare import base_label, compare, partner, verdict
 
 READINGS = ("reproduced", "contradicted", "inconclusive")
 RULE = ("A claim is reproduced where the paired verdict goes the paper's way at 95%, contradicted where it goes "
@@ -69,14 +69,6 @@ def _index(runs: list[dict]) -> dict[tuple, list[dict]]:
     return out
 
 
-def _partner(y: dict, candidates: list[dict]) -> tuple[dict, list[str]]:
-    """Of the runs `y` may be held against, the one of its own settings; else the first and how it differs."""
-    for x in candidates:
-        if not schedule_difference(x["config"], y["config"]):
-            return x, []
-    return candidates[0], schedule_difference(candidates[0]["config"], y["config"])
-
-
 def _reading(paper_x: float, paper_y: float, said: str) -> str:
     if said == "no difference at 95%" or paper_x == paper_y:
         return "inconclusive"
@@ -94,7 +86,7 @@ def claims(runs: list[dict]) -> tuple[list[Claim], list[str]]:
             if found is None:
                 notes.append(f"{where}: no run of {label}{f' ({setting})' if setting else ''} to hold it against")
                 continue
-            x, differ = _partner(y, found)
+            x, differ = partner(y, found)
             if differ:
                 notes.append(f"{where}: not held against {x['cell']['row']}, their settings differ in "
                              f"{', '.join(differ)}")
