@@ -45,6 +45,10 @@ class Task:
     # its physics run in host callbacks of the compiled program (MuJoCo C): one process steps every client,
     # so it runs in one process (on any number of its devices)
     host_physics: bool = False
+    # host physics that can start ahead of their step (MuJoCo C): submit(state, action, params) -> a ticket
+    # (ones), and step(state, action, params, (ticket, after)) returns that step's result once `after`, a
+    # value the program computes between the two, is there; what it computes there runs beside the physics
+    submit: Callable[[PhysicsState, jax.Array, Params], jax.Array] | None = None
     # the whole environment is gymnasium's, stepped on the host (envs/host.py): its state cannot be saved
     # in a checkpoint, and it runs on one device
     host: bool = False

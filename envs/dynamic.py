@@ -135,9 +135,16 @@ class DynamicEnv:
         obs = self.noisy(jax.random.fold_in(key, _RESET_NOISE), obs, centre)
         return EpisodeState(physics, params, jnp.zeros((), jnp.int32), obs)
 
+    def submit(self, state: EpisodeState, action: jax.Array) -> jax.Array | None:
+        """Where the task's physics run on the host beside the program (`Task.submit`): starts those of
+        `step(key, state, action, ...)` now and returns the ticket for that step's `pending`; else None."""
+        if self.task.submit is None:
+            return None
+        return self.task.submit(state.physics, action, state.params)
+
     def step(
         self, key: jax.Array, state: EpisodeState, action: jax.Array, centre: Params, auto_reset: bool = True,
-        reset_axis: str | None = None,
+        reset_axis: str | None = None, pending: tuple[jax.Array, jax.Array] | None = None,
     ) -> tuple[EpisodeState, StepResult]:
         """Step, then auto-reset (with freshly drawn physics) when the episode terminated or hit its
         time limit. Truncation is reported apart from termination so that learners bootstrap on it.
@@ -149,12 +156,16 @@ class DynamicEnv:
         (`jax.vmap(..., axis_name=...)`). Under vmap a per-client reset runs on every step for every client
         and is selected where done; for tasks with a `costly_reset` (MJX) it then runs under a conditional
         on any client of that axis being done instead, which skips most steps' resets (an episode lasts up
-        to 1,000 steps). The values are the same either way."""
+        to 1,000 steps). The values are the same either way.
+
+        `pending`: (the ticket of `submit(state, action)`, a value computed after it): the physics' result
+        is collected once that value is there (the same values as without)."""
         t = state.t + 1
         time_up = t >= self.task.max_episode_steps
         if self.task.host:
             return self._host_step(key, state, action, centre, t, time_up)
-        physics, reward, terminated = self.task.step(state.physics, action, state.params)
+        collect = () if pending is None else (pending,)  # only tasks with `submit` take it
+        physics, reward, terminated = self.task.step(state.physics, action, state.params, *collect)
         next_obs = self.noisy(jax.random.fold_in(key, _STEP_NOISE), self.task.observe(physics, state.params), centre)
         truncated = time_up & ~terminated
         done = terminated | truncated

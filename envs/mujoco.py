@@ -15,12 +15,13 @@ paper's MuJoCo heterogeneity is observation noise.
 from __future__ import annotations
 
 import contextlib
+import functools
 
 import jax
 
 from envs.base import Task
 from envs.brax_envs import HOST_BACKEND, SPECS, brax_env
-from envs.mujoco_host import host_engine
+from envs.mujoco_host import host_engine, host_submit
 
 # "auto": the faster engine for a batch of B environments stepped together (runs x clients): MuJoCo C at
 # every B on a CPU; on a GPU, MuJoCo C up to HOST_UP_TO[task] and MJX beyond. The crossovers are read off
@@ -62,18 +63,19 @@ def _with_system(env, sys):
 
 
 def _engine(name: str, backend: str):
-    """(Brax's environment of the task on `backend`'s physics, physics(params): a context in which the calls
-    traced inside step that one client's physics): the one interface of both engines."""
+    """(Brax's environment of the task on `backend`'s physics, physics(params, pending=None): a context in
+    which the calls traced inside step that one client's physics, the step's `pending` (host physics only,
+    `Task.submit`) collected): the one interface of both engines."""
     if backend == HOST_BACKEND:
         return host_engine(name)
-    return brax_env(name, backend), lambda params: contextlib.nullcontext()
+    return brax_env(name, backend), lambda params, pending=None: contextlib.nullcontext()
 
 
 @contextlib.contextmanager
-def _env_with_physics(name: str, backend: str, params):
+def _env_with_physics(name: str, backend: str, params, pending=None):
     """Brax's environment of the task, its physics those of one client for the calls traced inside."""
     env, physics = _engine(name, backend)
-    with _with_system(env, scaled_system(env.sys, params)) as e, physics(params):
+    with _with_system(env, scaled_system(env.sys, params)) as e, physics(params, pending):
         yield e
 
 
@@ -92,8 +94,8 @@ def make_mujoco_task(name: str, backend: str = "mjx") -> Task:
         return state.obs
 
     @jax.jit
-    def step(state, action, params):
-        with _env_with_physics(name, backend, params) as env:
+    def step(state, action, params, pending=None):
+        with _env_with_physics(name, backend, params, pending) as env:
             new = env.step(state, action)
         # Brax's wrappers keep the episode's bookkeeping in `info`; the bare env's `done` is termination.
         return new, new.reward, new.done > 0
@@ -115,6 +117,7 @@ def make_mujoco_task(name: str, backend: str = "mjx") -> Task:
         prepare=lambda: _engine(name, backend),
         costly_reset=True,
         host_physics=backend == HOST_BACKEND,
+        submit=functools.partial(host_submit, name) if backend == HOST_BACKEND else None,
     )
 
 

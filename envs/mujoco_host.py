@@ -17,11 +17,18 @@ termination) runs unchanged in JAX for both; this backend swaps only its physics
   forward pass of the last substep (before its integration), and Brax's rewards and observations read
   them there. The host model carries frame sensors on every body (position, orientation, linear and
   angular velocity of the body frame), which MuJoCo evaluates in that same forward pass.
+- **Physics beside the program** (`--td3.update-order sample-first`): `submit` starts a step of the whole
+  batch in a thread of its own and returns at once; the program goes on (the learner's update) and
+  `collect`, traced where Brax's code calls the pipeline, hands over that step's result. The two calls are
+  ordered by data: the update reads `submit`'s ticket (ones) and `collect` reads a value of the update.
+  `collect` returns the result of exactly its own arguments: a submitted step of other arguments (never
+  collected, e.g. after an error) is dropped and the step computed then.
 - **Per-client physics** are per-slot copies of the model whose masses, inertias and frictions are the
   nominal ones times the client's scales, as `envs.mujoco.scaled_system` scales MJX's model.
 """
 from __future__ import annotations
 
+import collections
 import contextlib
 import copy
 import functools
@@ -94,6 +101,9 @@ class HostPhysics:
         self._threads = threads or min(os.cpu_count() or 1, 16)
         self._pool: ThreadPoolExecutor | None = None
         self._lock = threading.Lock()
+        self._ahead: ThreadPoolExecutor | None = None  # steps submitted ahead of their collection
+        self._pending: collections.deque = collections.deque()  # (arguments, future) in submission order
+        self.recomputed = 0  # collections that found no submitted step of their arguments
 
     def _prepare(self, mass: np.ndarray, friction: np.ndarray) -> None:
         import mujoco
@@ -127,6 +137,28 @@ class HostPhysics:
         (state bits, qpos, qvel, sensors) after `n_frames` steps with ctrl held."""
         state = np.ascontiguousarray(bits).view(np.float64)
         return self._call(mass, friction, state, np.asarray(ctrl, np.float64))
+
+    def submit(self, bits, ctrl, mass, friction):
+        """Starts `step` of these arguments in a thread of its own and returns at once: ones, one per
+        slot (the ticket that the program's later computations read, which orders them after this)."""
+        args = tuple(np.array(a) for a in (bits, ctrl, mass, friction))  # XLA's buffers live for the call only
+        if self._ahead is None:
+            self._ahead = ThreadPoolExecutor(1, thread_name_prefix="mujoco-ahead")
+        self._pending.append((args, self._ahead.submit(self.step, *args)))
+        return (np.ones(len(args[0]), np.float32),)
+
+    def collect(self, bits, ctrl, ticket, after, mass, friction):
+        """`step(bits, ctrl, mass, friction)`: the submitted step's result, else (no submitted step of these
+        arguments) computed now. `ticket` and `after` only order the call in the program."""
+        del ticket, after
+        args = (bits, ctrl, mass, friction)
+        while self._pending:
+            submitted, future = self._pending.popleft()
+            result = future.result()
+            if all(np.array_equal(a, b) for a, b in zip(submitted, args)):
+                return result
+        self.recomputed += 1
+        return self.step(*args)
 
     def reset(self, qpos, qvel, mass, friction):
         """A new episode at (qpos, qvel), at rest otherwise (time 0, no activation, no warm start, no
@@ -201,10 +233,14 @@ class HostPipeline:
         self._shapes = (jax.ShapeDtypeStruct((2 * physics.nstate,), jnp.uint32), f32(m.nq), f32(m.nv),
                         f32(m.nsensordata))
         self.params = None
+        self.pending = None  # (ticket, after) of a step submitted ahead, for the step being traced
+
+    def _scales(self, params):
+        return params["mass"], params["friction"]
 
     def _call(self, host_fn, cores, *args):
-        scales = (self.params["mass"], self.params["friction"])
-        bits, q, qd, sensors = host_call(_batched(host_fn, (*cores, 0, 0)), self._shapes, *args, *scales)
+        bits, q, qd, sensors = host_call(_batched(host_fn, (*cores, 0, 0)), self._shapes, *args,
+                                         *self._scales(self.params))
         return self._state(bits, q, qd, sensors)
 
     def _state(self, bits, q, qd, sensors):
@@ -219,17 +255,26 @@ class HostPipeline:
         return self._call(self.host.reset, (1, 1), q, qd)
 
     def step(self, pipeline_state, action):
-        return self._call(self.host.step, (1, 1), pipeline_state.exact, action)
+        if self.pending is None:
+            return self._call(self.host.step, (1, 1), pipeline_state.exact, action)
+        return self._call(self.host.collect, (1, 1, 0, 0), pipeline_state.exact, action, *self.pending)
+
+    def submit(self, pipeline_state, action, params):
+        """The ticket of `step(pipeline_state, action)` started on the host now (`HostPhysics.submit`)."""
+        shape = (jax.ShapeDtypeStruct((), jnp.float32),)
+        return host_call(_batched(self.host.submit, (1, 1, 0, 0)), shape, pipeline_state.exact, action,
+                         *self._scales(params))[0]
 
 
 @contextlib.contextmanager
-def host_physics_of(pipeline: HostPipeline, params):
-    """The per-client physics that the host calls traced inside this block pass on."""
-    old, pipeline.params = pipeline.params, params
+def host_physics_of(pipeline: HostPipeline, params, pending=None):
+    """The per-client physics that the host calls traced inside this block pass on; `pending`: (ticket,
+    after) of this block's step, submitted ahead (`HostPipeline.submit`), or None."""
+    old, pipeline.params, pipeline.pending = (pipeline.params, pipeline.pending), params, pending
     try:
         yield
     finally:
-        pipeline.params = old
+        pipeline.params, pipeline.pending = old
 
 
 @functools.cache
@@ -243,7 +288,13 @@ def host_env(name: str):
 
 
 def host_engine(name: str):
-    """(the host environment of `name`, physics(params): the context in which its traced calls step those
-    per-client physics), as envs.mujoco's engines give them."""
+    """(the host environment of `name`, physics(params, pending=None): the context in which its traced
+    calls step those per-client physics), as envs.mujoco's engines give them."""
     env, pipeline = host_env(name)
-    return env, lambda params: host_physics_of(pipeline, params)
+    return env, functools.partial(host_physics_of, pipeline)
+
+
+def host_submit(name: str, state, action, params) -> jax.Array:
+    """Starts on the host the physics of the step of Brax's `state` (its env state) by `action`: the ticket
+    to pass, with a value computed after it, as the `pending` of that step (`envs.mujoco`'s task step)."""
+    return host_env(name)[1].submit(state.pipeline_state, action, params)

@@ -140,6 +140,9 @@ def _add_bench(sub) -> None:
     learner.add_argument("--repeats", type=ft.positive_int, default=5, help="timed calls (default: 5)")
     learner.add_argument("--hidden", type=ft.positive_int, default=256, help="network width (default: 256)")
     learner.add_argument("--batch-size", type=ft.positive_int, default=256, help="minibatch (default: 256)")
+    learner.add_argument("--update-order", default="insert-first", metavar="ORDER",
+                         help="TD3's order of storing a step and sampling its update: insert-first (default) or "
+                         "sample-first, which steps host physics (MuJoCo C) beside the update")
     learner.add_argument("--plain", action="store_true", help="also time plain TD3 (no ST, no AM), side by side")
     learner.add_argument("--backend", type=ft.backends, default="auto",
                          help="comma list of physics engines of the MuJoCo tasks, timed side by side "
@@ -336,7 +339,8 @@ def _bench_learner(args: dict) -> int:
 
     try:
         config = validate(Config(task=args["task"], method=args["method"], env=EnvConfig(backend=args["backend"][0]),
-                                 td3=TD3Config(hidden=args["hidden"], batch_size=args["batch_size"])))
+                                 td3=TD3Config(hidden=args["hidden"], batch_size=args["batch_size"],
+                                               update_order=args["update_order"])))
     except ConfigError as err:
         sys.stderr.write(f"fdrl bench: error: {err}\n")
         return 2

@@ -1,4 +1,5 @@
-"""A client's local phase: act, step its environment, store, and learn, one update per env step.
+"""A client's local phase: act, step its environment, store, and learn, one update per env step (under
+`td3.update_order` sample-first the update comes before the store, beside host physics).
 
 `make_client_update` returns pure functions for ONE client; the round vmaps them over the clients axis.
 The global step index `t` is shared by all clients and passed unbatched, so the schedule (warm-up,
@@ -184,9 +185,13 @@ def _make_learn(config: Config, strategy: Strategy, td3: TD3) -> Callable:
     and the strategy's hooks) and the targets."""
     t_cfg = config.td3
 
-    def learn(agent: AgentState, buffer: ReplayBuffer, fed, key, u, metrics):
+    def learn(agent: AgentState, buffer: ReplayBuffer, fed, key, u, metrics, ticket=None):
+        """`ticket`: ones from a host step started ahead (`DynamicEnv.submit`); the batch is multiplied by
+        it, so that the update runs after that start, beside the physics."""
         k_b, k_aux_b, k_c, k_aux, _ = jax.random.split(key, 5)  # the fifth is drop/grow's (topology)
         batch = replay_sample(buffer, k_b, t_cfg.batch_size)
+        if ticket is not None:
+            batch = batch.replace(obs=batch.obs * ticket)
         agent, info = update_critic(td3, agent, batch, k_c)
         metrics = _record(metrics, info)
 
@@ -230,42 +235,47 @@ def _make_topology(config: Config) -> tuple[Callable, Callable]:
 
 def _make_env_and_learn(config: Config, env: DynamicEnv, td3: TD3, learn: Callable) -> Callable:
     t_cfg, warmup, max_a, names = config.td3, config.td3.warmup_steps, env.max_action, metric_names(config)
+    sample_first = t_cfg.update_order == "sample-first"
 
-    def env_and_learn(client: ClientState, t: jax.Array, reset_axis: str | None
-                      ) -> tuple[ClientState, dict, jax.Array]:
-        """A step without drop/grow; also returns the step's learning key, which drop/grow draws from."""
-        key, k_noise, k_rand, k_env, k_learn = jax.random.split(client.key, 5)
-        obs = client.env.obs
-        a_pi, _ = td3.actor.apply(client.agent.actor.variables, obs)
+    def act(client: ClientState, t, k_noise, k_rand) -> jax.Array:
+        a_pi, _ = td3.actor.apply(client.agent.actor.variables, client.env.obs)
         explore = jnp.clip(a_pi + t_cfg.exploration_noise * max_a * jax.random.normal(k_noise, a_pi.shape), -max_a, max_a)
         random = jax.random.uniform(k_rand, a_pi.shape, minval=-max_a, maxval=max_a)
-        action = jnp.where(t < warmup, random, explore)
-        env_state, res = env.step(k_env, client.env, action, client.centre, reset_axis=reset_axis)
-        transition = Batch(obs, action, res.reward, res.next_obs, res.terminated.astype(jnp.float32))
-        buffer = replay_add(client.buffer, transition)
-        ep_return = client.episode_return + res.reward
-        done = res.terminated | res.truncated
+        return jnp.where(t < warmup, random, explore)
 
-        metrics = _zeros_metrics(names)
-        metrics = jax.tree.map(
-            lambda old, new: jnp.where(done, new, old),
-            metrics,
-            _record(metrics, {"episode_return": ep_return}),
-        )
-        agent, fed, metrics = jax.lax.cond(
+    def learned(client: ClientState, buffer: ReplayBuffer, t, k_learn, metrics, ticket=None):
+        return jax.lax.cond(
             t >= warmup,
-            lambda op: learn(op[0], buffer, op[1], k_learn, t - warmup, op[2]),
+            lambda op: learn(op[0], buffer, op[1], k_learn, t - warmup, op[2], ticket),
             lambda op: op,
             (client.agent, client.fed, metrics),
         )
-        client = client.replace(
-            agent=agent,
-            fed=fed,
-            buffer=buffer,
-            env=env_state,
-            key=key,
-            episode_return=jnp.where(done, 0.0, ep_return),
-        )
+
+    def env_and_learn(client: ClientState, t: jax.Array, reset_axis: str | None
+                      ) -> tuple[ClientState, dict, jax.Array]:
+        """A step without drop/grow; also returns the step's learning key, which drop/grow draws from.
+        Sample-first: the update learns from the buffer before this step's transition, while the host
+        steps the physics where it can (`DynamicEnv.submit`)."""
+        key, k_noise, k_rand, k_env, k_learn = jax.random.split(client.key, 5)
+        action = act(client, t, k_noise, k_rand)
+        metrics = _zeros_metrics(names)
+        if sample_first:
+            ticket = env.submit(client.env, action)
+            agent, fed, metrics = learned(client, client.buffer, t, k_learn, metrics, ticket)
+            pending = None if ticket is None else (ticket, metrics["critic_loss"])
+            env_state, res = env.step(k_env, client.env, action, client.centre, reset_axis=reset_axis, pending=pending)
+        else:
+            env_state, res = env.step(k_env, client.env, action, client.centre, reset_axis=reset_axis)
+        transition = Batch(client.env.obs, action, res.reward, res.next_obs, res.terminated.astype(jnp.float32))
+        buffer = replay_add(client.buffer, transition)
+        ep_return = client.episode_return + res.reward
+        done = res.terminated | res.truncated
+        metrics = jax.tree.map(lambda old, new: jnp.where(done, new, old), metrics,
+                               _record(metrics, {"episode_return": ep_return}))
+        if not sample_first:
+            agent, fed, metrics = learned(client, buffer, t, k_learn, metrics)
+        client = client.replace(agent=agent, fed=fed, buffer=buffer, env=env_state, key=key,
+                                episode_return=jnp.where(done, 0.0, ep_return))
         return client, metrics, k_learn
 
     return env_and_learn

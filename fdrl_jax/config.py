@@ -20,6 +20,7 @@ class ConfigError(ValueError):
 
 
 BUFFER_DTYPES = ("float32", "bfloat16", "float16")
+UPDATE_ORDERS = ("insert-first", "sample-first")
 AUX_STEPS = ("raw", "normalized", "adam")
 
 
@@ -43,6 +44,10 @@ class TD3Config:
     # float32 | bfloat16 | float16: what the replay buffer stores (sampled batches are float32 again);
     # half of float32's memory, e.g. for the paper's MuJoCo schedule at many clients; rounds observations
     buffer_dtype: str = "float32"
+    # insert-first (SB3's: step t's transition is stored before step t's update samples its batch) |
+    # sample-first (step t's update samples the transitions before it; where the task's physics run on the
+    # host, they then step beside the update: docs/design.md, "Physics beside the update")
+    update_order: str = "insert-first"
 
 
 @dataclass(frozen=True)
@@ -312,6 +317,7 @@ def _check_td3(t: TD3Config) -> None:
     for name in ("policy_delay", "warmup_steps", "buffer_size"):
         _check(getattr(t, name) >= 1, f"td3.{name}", f"got {getattr(t, name)}; must be an integer >= 1")
     _choice(t.buffer_dtype, "td3.buffer_dtype", BUFFER_DTYPES)
+    _choice(t.update_order, "td3.update_order", UPDATE_ORDERS)
 
 
 def _check_sparse(s: SparseConfig) -> None:

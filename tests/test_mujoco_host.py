@@ -1,4 +1,5 @@
 """The MuJoCo C backend (`--env.backend mujoco`): the same tasks as MJX, physics on the host."""
+import dataclasses
 import json
 
 import jax
@@ -149,3 +150,40 @@ def test_a_job_of_several_processes_does_not_run_mujoco_c(tmp_path, monkeypatch)
     with pytest.raises(RunError, match="steps every client's physics in one process; a job of 2 processes runs"):
         run_group([Cell("r", run_config(HOPPER_RUN))], tmp_path, progress=False)
     assert not any(tmp_path.iterdir())
+
+
+def test_a_step_submitted_ahead_is_collected_bit_for_bit_and_others_are_computed():
+    host = host_env("hopper")[1].host
+    n = 3
+    qpos = np.tile(host.model.qpos0, (n, 1)) + np.linspace(0, 0.01, n)[:, None]
+    bits = host.reset(qpos, np.zeros((n, host.model.nv)), np.ones(n), np.ones(n))[0]
+    ctrl, ones, other = np.full((n, 3), 0.5, np.float32), np.ones(n), np.full(n, 0.7)
+    recomputed = host.recomputed
+    (ticket,) = host.submit(bits, ctrl, ones, other)
+    np.testing.assert_array_equal(ticket, np.ones(n, np.float32))
+    for a, b in zip(host.collect(bits, ctrl, ticket, ticket, ones, other), host.step(bits, ctrl, ones, other)):
+        np.testing.assert_array_equal(a, b)
+    assert host.recomputed == recomputed
+    host.submit(bits, ctrl, ones, other)  # never collected: the next collection of other arguments drops it
+    for a, b in zip(host.collect(bits, -ctrl, ticket, ticket, ones, ones), host.step(bits, -ctrl, ones, ones)):
+        np.testing.assert_array_equal(a, b)
+    assert host.recomputed == recomputed + 1 and not host._pending
+
+
+def test_sample_first_steps_the_physics_beside_the_update_and_writes_the_serial_runs_metrics(tmp_path, monkeypatch):
+    """Sample-first on MuJoCo C submits each step's physics before the update and collects them after:
+    every collection finds its step, and the run writes the metrics of the same order with the host step
+    called in one piece (its task without `submit`), bit for bit. (What the order itself changes:
+    test_td3.py.)"""
+    short_episodes(monkeypatch, "hopper")
+    host = host_env("hopper")[1].host
+    run = [*HOPPER_RUN, "--td3.update-order", "sample-first", "--no-progress", "--out", str(tmp_path)]
+    submitted, recomputed = [], host.recomputed
+    monkeypatch.setattr(host, "submit", lambda *a, fn=host.submit: submitted.append(1) or fn(*a))
+    assert main(["run", *run, "--name", "ahead"]) == 0
+    assert len(submitted) == 2 * 6 and host.recomputed == recomputed  # 2 rounds x 6 steps, all collected
+    whole = envs.make_mujoco_task
+    monkeypatch.setattr(envs, "make_mujoco_task", lambda *a: dataclasses.replace(whole(*a), submit=None))
+    assert main(["run", *run, "--name", "serial"]) == 0
+    rows = lambda name: (tmp_path / name / "metrics.jsonl").read_text()
+    assert rows("ahead") == rows("serial") and len(submitted) == 12

@@ -3,11 +3,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from fdrl_jax.client import make_client_update
 from fdrl_jax.config import TD3Config
 from fdrl_jax.replay import Batch
+from fdrl_jax.strategies import make_strategy
 from fdrl_jax.td3 import (actor_loss, critic_loss, init_agent, make_td3, soft_update, target_action, td_target,
                           update_actor, update_critic)
-from tests.helpers import index, np_mlp, small_config
+from tests.helpers import index, make_env, np_mlp, small_config
 
 
 def _setup(gamma=0.9):
@@ -95,3 +97,25 @@ def test_update_steps_lower_their_losses_and_soft_update():
     target = {"k": jnp.array([[3.0, 5.0]])}
     masks = {"k": jnp.array([[True, False]])}
     np.testing.assert_allclose(soft_update(online, target, masks, 0.25)["k"], [[0.25 * 1 + 0.75 * 3, 0.0]])
+
+
+@pytest.mark.parametrize("order", ["insert-first", "sample-first"])
+def test_the_first_update_samples_the_transitions_its_order_allows(order):
+    """Warm-up of one step stores transition 0; the update of step 1 then learns from transitions 0 and 1
+    (insert-first, SB3's order) or from transition 0 alone (sample-first: every sampled row is it, so the
+    critic's step is `update_critic` on 8 copies of it, with the step's own key)."""
+    config = small_config(td3=TD3Config(hidden=8, batch_size=8, warmup_steps=1, update_order=order))
+    env = make_env(config)
+    fns = make_client_update(config, env, make_strategy(config, env))
+    keys = jax.random.split(jax.random.key(3), 3)
+    client = jax.jit(fns.init)(*keys)
+    after_warmup, _ = jax.jit(fns.step)(client, jnp.asarray(0))
+    stepped, _ = jax.jit(fns.step)(after_warmup, jnp.asarray(1))
+    assert int(after_warmup.buffer.size) == 1 and int(stepped.buffer.size) == 2
+    k_learn = jax.random.split(after_warmup.key, 5)[4]
+    k_critic = jax.random.split(k_learn, 5)[2]
+    first = jax.tree.map(lambda d: jnp.repeat(d[:1], 8, axis=0), after_warmup.buffer.data)
+    alone, _ = jax.jit(lambda a, b, k: update_critic(fns.td3, a, b, k))(after_warmup.agent, first, k_critic)
+    same = jax.tree.map(lambda x, y: bool(jnp.array_equal(x, y)), stepped.agent.critic.params, alone.critic.params)
+    assert all(jax.tree.leaves(same)) == (order == "sample-first")
+    assert jnp.array_equal(stepped.buffer.data.obs[1], after_warmup.env.obs)  # step 1's transition stored
