@@ -1,4 +1,5 @@
-"""Paired comparisons of a report: each ST+X, AM+X and Ours+X run against its baseline X.
+"""Paired comparisons of a report: each ST+X, AM+X and Ours+X run against its baseline X, and each run of a
+sweep against the sweep's first.
 
 For a pair (X's final returns x over seeds, the variant's y) the report gives:
 - the difference of means, mean(y) - mean(x), with a 95% percentile bootstrap interval (the seeds of each
@@ -10,6 +11,10 @@ For a pair (X's final returns x over seeds, the variant's y) the report gives:
 
 A pair is formed only where the two runs share their task, table, setting and schedule (clients, rounds,
 local steps, TD3 and environment settings); where they do not, the report says which fields differ.
+
+A sweep (runs of one method and task whose configs differ, e.g. in `--td3.hidden`, or a grid's cells of
+one method) also compares each of its runs with its first in the report's order: the verdict on the flag
+swept. Within a paper's table only runs of one setting form a sweep.
 """
 from __future__ import annotations
 
@@ -21,12 +26,14 @@ VARIANTS = ("ST+", "AM+", "Ours+")
 # what may differ between X and its variant: the method, the two modules and their settings, the seeds
 METHOD_FIELDS = {"method", "st", "am", "sparse", "aux", "seeds", "seed", "chunk_rounds", "diagnose_returns", "qavg",
                  "fedkl", "frd", "afedpg", "sccd"}
+# what two runs of a sweep may differ in without being told apart by it
+NOT_SWEPT = {"seeds", "seed", "chunk_rounds", "diagnose_returns"}
 RESAMPLES = 5000
 
 
 class Comparison(NamedTuple):
-    baseline: str  # the row of X
-    variant: str  # the row of ST+X, AM+X or Ours+X
+    baseline: str  # the row of X (of a sweep: its first run)
+    variant: str  # the row of ST+X, AM+X or Ours+X (of a sweep: another of its runs)
     column: str  # the task
     table: int | None
     difference: float  # mean(variant) - mean(baseline)
@@ -90,14 +97,16 @@ def schedule_difference(a: dict, b: dict, prefix: str = "") -> list[str]:
     return out
 
 
+def _cell_key(run: dict, label: str) -> tuple:
+    return run["cell"]["table"], run["cell"]["column"], run["cell"]["setting"], label
+
+
 def pair_runs(runs: list[dict]) -> tuple[list[tuple[dict, dict]], list[str]]:
     """(baseline, variant) pairs among report runs, and one note per variant that found no comparable X.
 
     A run is matched on its table, task and setting; its baseline is a run of the bare label with the
     same settings (in a sweep, the one of its own values)."""
-    def key(r, label):
-        return r["cell"]["table"], r["cell"]["column"], r["cell"]["setting"], label
-
+    key = _cell_key
     baselines: dict[tuple, list[dict]] = {}
     for r in runs:
         if base_label(r["label"]) is None:
@@ -129,8 +138,31 @@ def partner(run: dict, candidates: list[dict]) -> tuple[dict, list[str]]:
     return candidates[0], schedule_difference(candidates[0]["config"], run["config"])
 
 
+def _swept(a: dict, b: dict, prefix: str = "") -> bool:
+    """Whether two recorded configs differ in a field other than NOT_SWEPT's."""
+    for key in set(a) | set(b):
+        va, vb = a.get(key), b.get(key)
+        if not prefix and key in NOT_SWEPT:
+            continue
+        if (_swept(va, vb, f"{key}.") if isinstance(va, dict) and isinstance(vb, dict) else va != vb):
+            return True
+    return False
+
+
+def sweep_pairs(runs: list[dict]) -> list[tuple[dict, dict]]:
+    """(first, other) for each run of a sweep but its first, in the report's order: runs of one label and
+    task whose configs differ, outside the paper's tables (where a grid records its swept values as the
+    setting) or within one setting of a table (whose settings are the paper's conditions, not treatments)."""
+    sweeps: dict[tuple, list[dict]] = {}
+    for r in runs:
+        key = _cell_key(r, r["label"])
+        sweeps.setdefault(key if r["cell"]["table"] is not None else (None, key[1], key[3]), []).append(r)
+    return [(group[0], r) for group in sweeps.values() for r in group[1:] if _swept(group[0]["config"], r["config"])]
+
+
 def comparisons(runs: list[dict]) -> tuple[list[Comparison], list[str]]:
     pairs, notes = pair_runs(runs)
+    pairs += sweep_pairs(runs)
     out = []
     for x, y in pairs:
         xs, ys = x["summary"]["final_return_seeds"], y["summary"]["final_return_seeds"]

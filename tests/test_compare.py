@@ -81,7 +81,8 @@ def test_report_merges_folders_and_compares_each_variant_with_its_baseline(tmp_p
 def test_a_sweep_reports_each_run_named_by_what_differs_and_pairs_within_its_settings(tmp_path, capsys):
     """Two `--name keep` runs of QAvg that differ in --td3.hidden (the CLI names the second keep-1), each with
     its Ours+QAvg: one row per run, named by its run name and the flags where it differs from the others;
-    each Ours+QAvg compared with the QAvg of its own width. A run's own folder makes a report of it."""
+    each Ours+QAvg compared with the QAvg of its own width, and each width with the first of its method
+    (the same configuration twice is no sweep). A run's own folder makes a report of it."""
     base = [float(v) for v in range(10)]
     for name, hidden, gain in (("keep", 16, 50), ("keep-1", 32, -50)):
         _run(tmp_path / "a" / name, "QAvg", base, td3={"hidden": hidden})
@@ -93,13 +94,16 @@ def test_a_sweep_reports_each_run_named_by_what_differs_and_pairs_within_its_set
         assert f"| {row} |" in md, row
     verdicts = {(r["variant"], r["baseline"]): r["verdict"] for r in csv.DictReader((tmp_path / "a" / "comparisons.csv").open())}
     assert verdicts == {("Ours+QAvg (ours-keep: td3.hidden=16)", "QAvg (keep: td3.hidden=16)"): "better",
-                        ("Ours+QAvg (ours-keep-1: td3.hidden=32)", "QAvg (keep-1: td3.hidden=32)"): "worse"}
+                        ("Ours+QAvg (ours-keep-1: td3.hidden=32)", "QAvg (keep-1: td3.hidden=32)"): "worse",
+                        # the flag swept: each run against the sweep's first of its method
+                        ("QAvg (keep-1: td3.hidden=32)", "QAvg (keep: td3.hidden=16)"): "no difference at 95%",
+                        ("Ours+QAvg (ours-keep-1: td3.hidden=32)", "Ours+QAvg (ours-keep: td3.hidden=16)"): "worse"}
     # the same configuration under one name in two folders: told apart by their folders
     _run(tmp_path / "b" / "keep", "QAvg", base, td3={"hidden": 16})
     assert main(["report", str(tmp_path / "a" / "keep"), str(tmp_path / "b"), "--out", str(tmp_path / "r"),
                  "--no-plots"]) == 0
     md = (tmp_path / "r" / "report.md").read_text()
-    assert "| QAvg (a/keep) |" in md and "| QAvg (b/keep) |" in md
+    assert "| QAvg (a/keep) |" in md and "| QAvg (b/keep) |" in md and "## Paired comparisons" not in md
     assert main(["report", str(tmp_path / "b" / "keep"), "--no-plots"]) == 0  # one run's folder
     assert "| QAvg |" in (tmp_path / "b" / "keep" / "report.md").read_text()
     capsys.readouterr()
@@ -117,3 +121,25 @@ def test_a_report_replaces_only_the_files_that_a_report_wrote(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err == f"fdrl report: error: out: {mine / 'report.md'} exists and no fdrl report wrote it; name another --out, or move it\n"
     assert (mine / "report.md").read_text() == "my notes\n" and [p.name for p in mine.iterdir()] == ["report.md"]
+
+
+def test_a_grids_cells_of_one_method_are_compared_with_its_first_and_a_tables_settings_are_not(tmp_path):
+    """A grid records its swept values as each cell's setting: its cells of one method form a sweep. A
+    paper's table records its conditions (psi, say) there: those are not compared with each other."""
+    base = [float(v) for v in range(10)]
+    for folder, table, key, values in (("grid", None, "td3.update_order", ("insert-first", "sample-first")),
+                                       ("table", 1, "env.obs_noise", (0, 1))):
+        for i, value in enumerate(values):
+            run = tmp_path / folder / f"c{i}"
+            section, field = key.split(".")
+            _run(run, "Ours+QAvg", [v + 100 * i for v in base], **{section: {field: value}})
+            meta = json.loads((run / "config.json").read_text())
+            meta["cell"] = {"table": table, "row": f"Ours+QAvg ({key}={value})", "column": "pendulum",
+                            "setting": f"{key}={value}", "paper": None}
+            (run / "config.json").write_text(json.dumps(meta))
+        assert main(["report", str(tmp_path / folder), "--no-plots"]) == 0
+    rows = lambda folder: [(r["variant"], r["baseline"], r["verdict"])
+                           for r in csv.DictReader((tmp_path / folder / "comparisons.csv").open())]
+    assert rows("grid") == [("Ours+QAvg (td3.update_order=sample-first)", "Ours+QAvg (td3.update_order=insert-first)",
+                             "better")]
+    assert rows("table") == []
