@@ -7,7 +7,8 @@
 # runs/curve where an earlier call left it) or profile TASK... (where the env piece's time goes on MuJoCo C at
 # K = 5 and 500: benchmarks/profile_env.py's rows with the traces' summary; the jax.profiler traces
 # themselves, tens of MB, go to TRACES, default runs/traces) or hostcall TASK... (Ours+QAvg at K = 5, 1 and
-# 5 seeds, with the pipeline's host call and with FDRL_PURE_CALLBACK=1, alternated three times). Each step has its own limit (timeout's SIGTERM lets a run
+# 5 seeds, through jax.pure_callback (FDRL_PURE_CALLBACK=1), the pipeline's host call, and that with
+# `--update-order sample-first` (the physics beside the update), alternated three times). Each step has its own limit (timeout's SIGTERM lets a run
 # finish its round and checkpoint). SMALL=1 shrinks every size, to check the script on a CPU.
 set -uo pipefail
 part=${1:?part: bench TASK..., hostcall TASK..., curve LIMIT or profile TASK...}
@@ -71,11 +72,13 @@ case $part in
         -exec cp {} "$out/curve/$(basename "$run")/" \;
     done
     ;;
-  hostcall)  # the pipeline's host call against jax.pure_callback, alternated three times, on MuJoCo C
+  hostcall)  # jax.pure_callback, the pipeline's host call, and that with the physics beside the update
     for task in "$@"; do
       for i in 1 2 3; do
         FDRL_PURE_CALLBACK=1 bench "$task-pure-$i" "${LIMIT_SMALL:-240}" "$task" "$k1" "1,$seeds" --backend mujoco
         bench "$task-direct-$i" "${LIMIT_SMALL:-240}" "$task" "$k1" "1,$seeds" --backend mujoco
+        bench "$task-ahead-$i" "${LIMIT_SMALL:-240}" "$task" "$k1" "1,$seeds" --backend mujoco \
+          --update-order sample-first
       done
     done
     ;;
