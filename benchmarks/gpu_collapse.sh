@@ -14,6 +14,8 @@
 #             AM+ and Ours+QAvg, 10 seeds), one process per cell, then `fdrl report` of each grid
 #   verdict   TASK: QAvg, ST+QAvg, AM+QAvg, Ours+QAvg on the paper's setting (5 clients x 5 seeds,
 #             psi = 0, 10,000 local steps a round, ROUNDS rounds), then `fdrl report` with the verdicts
+#   order     TASK: Ours+QAvg in each update order (insert-first, sample-first: docs/design.md, "Physics
+#             beside the update") on verdict's setting, then `fdrl report`: whether the order changes learning
 #   bench     Ours+QAvg's client-updates/s against the code of BASE (a folder holding another checkout's
 #             fdrl_jax, envs and experiments, e.g. `git archive REV fdrl_jax envs experiments | tar -x -C
 #             .base`), alternated three times, at K = 5 (BENCH_SEEDS=1,5 adds 5 x 5 seeds)
@@ -22,7 +24,7 @@
 # part is run again until its runs finish. What the report needs is packed into $OUT/collapse-PART.tgz.
 # SMALL=1 shrinks every size, to check the script on a CPU.
 set -uo pipefail
-part=${1:?part: diagnose, verdict TASK or bench}
+part=${1:?part: diagnose, screen, ablate, verdict TASK, order TASK or bench}
 limit=${2:?LIMIT: seconds for each run of this call}
 task=${3:-halfcheetah}
 out=${OUT:-collapse-out}  # gets one file: the tarball
@@ -106,6 +108,13 @@ case $part in
     for m in QAvg ST+QAvg AM+QAvg Ours+QAvg; do one "$m" "$vseeds" "$rounds" --method "$m" & done
     wait
     ;;
+  order)
+    export XLA_PYTHON_CLIENT_MEM_FRACTION=0.45  # two processes on one card
+    for o in insert-first sample-first; do
+      one "Ours+QAvg-$o" "$vseeds" "$rounds" --method Ours+QAvg --td3.update-order "$o" &
+    done
+    wait
+    ;;
   bench)
     base=${BASE:?BASE: a folder with the other checkout}
     for i in 1 2 3; do
@@ -117,10 +126,10 @@ case $part in
       done
     done
     ;;
-  *) echo "part: got $part; allowed: diagnose, verdict TASK, bench"; exit 2 ;;
+  *) echo "part: got $part; allowed: diagnose, screen, ablate, verdict TASK, order TASK, bench"; exit 2 ;;
 esac
 for dir in "$root/$part"-*/; do  # a report holds one run per cell: the verdicts' parts
-  [[ $part == verdict || $part == ablate ]] || break
+  [[ $part == verdict || $part == ablate || $part == order ]] || break
   ls "$dir"*/summary.json > /dev/null 2>&1 || continue
   $fdrl report "$dir" --iqm > "$dir/report.log" 2>&1 || cat "$dir/report.log"
   grep -A30 -i "comparisons\|verdict" "$dir/report.md" 2>/dev/null | head -40
