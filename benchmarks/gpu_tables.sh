@@ -10,6 +10,8 @@
 #           20 rounds x 10,000 steps (--scale 0.2) on MuJoCo C; one process per method family (QAvg, FRL,
 #           AFedPG, each with its Ours+X)
 #   mujoco-rest  the same on walker2d, ant and humanoid, as far as the GPU time goes
+#   t1 PATTERN...  Table 1's cells matching each PATTERN (`fdrl table --only`), one process per pattern side
+#           by side, on mujoco's schedule: e.g. `t1 t1-halfcheetah-qavg-obs_noise0 t1-halfcheetah-ours+qavg-obs_noise0`
 #   report  `fdrl report --iqm` of every table folder, with the paired verdicts, and of all of them merged
 #           into runs/tables/all (the paper's claims read table by table, experiments/verdicts.py)
 # Every run is checkpointed each few rounds under runs/tables/ and resumed there by the next call of its
@@ -18,8 +20,9 @@
 # report needs (no checkpoints) is packed into $OUT/tables-PART.tgz. SMALL=1 shrinks every part to a few
 # rounds, 2 seeds and one method, to check the script on a CPU.
 set -uo pipefail
-part=${1:?part: gym, box2d, mujoco, mujoco-rest or report}
+part=${1:?part: gym, box2d, mujoco, mujoco-rest, t1 or report}
 limit=${2:?LIMIT: seconds for each process of this call}
+shift 2
 out=${OUT:-tables-out}  # gets one file: the tarball
 root=runs/tables
 logs=$root/logs
@@ -81,6 +84,15 @@ case $part in
     ;;
   mujoco) mujoco halfcheetah hopper ;;
   mujoco-rest) mujoco walker2d ant humanoid ;;
+  t1)
+    (($#)) || { echo "t1: name at least one PATTERN of Table 1's cells"; exit 2; }
+    export XLA_PYTHON_CLIENT_MEM_FRACTION=$(${PYTHON:-python3} -c "print(round(0.9 / $#, 2))")
+    for pattern in "$@"; do
+      table 1 "$pattern" "$limit" --only "$pattern" --seeds "$mj_seeds" --scale "$mj_scale" --resume \
+        --checkpoint-every "$ckpt" &
+    done
+    wait
+    ;;
   report)
     for dir in "$root"/t*/; do
       ls "$dir"*/summary.json > /dev/null 2>&1 || continue
@@ -93,7 +105,7 @@ case $part in
       sed -n '/^## Against the paper/,$p' "$root/all/report.md" | grep -E "^### |claims?:"
     fi
     ;;
-  *) echo "part: got $part; allowed: gym, box2d, mujoco, mujoco-rest, report"; exit 2 ;;
+  *) echo "part: got $part; allowed: gym, box2d, mujoco, mujoco-rest, t1 PATTERN..., report"; exit 2 ;;
 esac
 (cd "$root" && find . -maxdepth 3 -type f \( -name "*.json" -o -name "*.jsonl" -o -name "*.md" -o -name "*.csv" \
   -o -name "*.png" -o -name "*.log" \) -print0 | tar --null -czf - -T -) > "$out/tables-$part.tgz"
