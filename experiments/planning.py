@@ -22,7 +22,7 @@ from fdrl_jax.config import buffer_capacity
 from fdrl_jax.program import Program, make_program
 from experiments.cells import Cell, RunError
 from experiments.device_memory import device_memory_limit, over_device_limit
-from experiments.run_folder import RunFolder, name_error, safe_name, saved_rounds
+from experiments.run_folder import RunFolder, name_error, safe_name, same_config, saved_rounds
 
 
 class Plan(NamedTuple):
@@ -126,7 +126,7 @@ def _check_unfinished(todo: list[tuple[Cell, RunFolder]], resume: bool, console:
     """Without --force, a folder is continued only as it was asked for, and never silently started over."""
     for c, f in todo:
         recorded = f.recorded_config()
-        if recorded is not None and recorded != c.config.to_dict():
+        if recorded is not None and not same_config(recorded, c.config.to_dict()):
             raise RunError(f"{f.path} holds a run of another configuration; --force overwrites it, or choose "
                            "another output folder")
         if f.started() and not resume:

@@ -103,6 +103,26 @@ def final_return(per_round: np.ndarray) -> np.ndarray:
     return per_round[-FINAL_WINDOW:].mean(axis=0)
 
 
+def same_config(recorded: dict, current: dict, defaults: dict | None = None) -> bool:
+    """Whether a run folder's recorded config is `current`: a field that the record lacks (one added to the
+    config since the run was made) counts as the same where `current` holds its default, the behaviour of
+    the code that wrote the record. `defaults`: the config's defaults (`Config()`'s) at this level."""
+    if defaults is None:
+        from fdrl_jax.config import Config
+
+        defaults = Config().to_dict()
+    for key in set(recorded) | set(current):
+        if key not in recorded:
+            if key not in defaults or current[key] != defaults[key]:
+                return False
+        elif isinstance(recorded[key], dict) and isinstance(current.get(key), dict):
+            if not same_config(recorded[key], current[key], defaults.get(key) or {}):
+                return False
+        elif recorded[key] != current.get(key, object()):
+            return False
+    return True
+
+
 class RunFolder:
     def __init__(self, path: Path):
         self.path = Path(path)
@@ -140,7 +160,8 @@ class RunFolder:
         return self._recorded("name", str)
 
     def finished(self, config: dict) -> bool:
-        return self.summary_path.exists() and self.recorded_config() == config
+        recorded = self.recorded_config()
+        return self.summary_path.exists() and recorded is not None and same_config(recorded, config)
 
     def started(self) -> bool:
         """Something a rerun would lose: a round recorded or a checkpoint saved (an empty log or checkpoint

@@ -18,7 +18,7 @@ from experiments.cells import Cell, RunError, check_controls, group_cells
 from experiments.device_memory import program_bytes
 from experiments.group_run import group_summaries, run_group, run_planned_group
 from experiments.planning import check_fits, lower_plan, plan_to_fit, timed_compile
-from experiments.run_folder import RunFolder, name_error, safe_name
+from experiments.run_folder import RunFolder, name_error, safe_name, same_config
 
 
 def run_cells(cells: list[Cell], out_root: str | Path, compile_workers: int | None = None, *, force: bool = False,
@@ -113,7 +113,8 @@ def _check_named_run(root: Path, name: str | None) -> None:
 
 def _taken(folder: RunFolder, name: str, config: Config) -> bool:
     """The folder holds another run: another configuration, or another name that the disk folded into it."""
-    return folder.path.exists() and (folder.recorded_config() != config.to_dict()
+    recorded = folder.recorded_config()
+    return folder.path.exists() and (recorded is None or not same_config(recorded, config.to_dict())
                                      or folder.recorded_name() not in (None, name))
 
 

@@ -1,4 +1,5 @@
 """The experiment layer: presets, grid validation, batching, resume, NaN handling, skip and reports."""
+import dataclasses
 import json
 
 import envs
@@ -545,3 +546,40 @@ def test_the_grids_that_results_md_runs_load_as_written():
     assert {c.config.rounds for c in cells["long"]} == {200}
     assert [(c.config.td3.update_order, c.config.td3.hidden) for c in cells["update_order"]] == [
         ("insert-first", 64), ("sample-first", 64)]
+
+
+def test_a_run_recorded_before_a_field_existed_resumes_where_that_field_holds_its_default(tmp_path):
+    """config.json of a run made before `td3.update_order` existed lacks it: resumed as it was (insert-first,
+    the default), exactly; asked for the other order, it is another configuration."""
+    from experiments.run_folder import same_config
+    from fdrl_jax.config import Config
+
+    config = small_config(**TINY)
+    full = run_group([Cell("r", config)], tmp_path / "full", progress=False)[0]
+
+    def interrupt(done):
+        if done == 1:
+            raise KeyboardInterrupt
+
+    with pytest.raises(Interrupted):
+        run_group([Cell("r", config)], tmp_path, progress=False, checkpoint_every=1, on_chunk=interrupt)
+    meta_path = tmp_path / "r" / "config.json"
+    meta = json.loads(meta_path.read_text())
+    del meta["config"]["td3"]["update_order"]
+    meta_path.write_text(json.dumps(meta))
+    other = config.replace(td3=dataclasses.replace(config.td3, update_order="sample-first"))
+    with pytest.raises(RunError, match="holds a run of another configuration"):
+        run_group([Cell("r", other)], tmp_path, progress=False, resume=True)
+    resumed = run_group([Cell("r", config)], tmp_path, progress=False, resume=True)[0]
+    assert resumed["final_return_seeds"] == full["final_return_seeds"]
+    assert _rows(tmp_path / "r") == _rows(tmp_path / "full" / "r")
+    defaults = Config().to_dict()
+    assert not same_config({"rounds": 3}, {"rounds": 4}, defaults) and not same_config({}, {"gone": 1}, defaults)
+    # `fdrl run --name r` of that configuration again: the finished run is skipped, not joined by r-1
+    argv = ["run", *TINY_ARGV, "--out", str(tmp_path / "cli"), "--name", "r", "--no-progress"]
+    assert main(argv) == 0
+    meta_path = tmp_path / "cli" / "r" / "config.json"
+    meta = json.loads(meta_path.read_text())
+    del meta["config"]["td3"]["update_order"]
+    meta_path.write_text(json.dumps(meta))
+    assert main(argv) == 0 and sorted(p.name for p in (tmp_path / "cli").iterdir()) == ["r"]
