@@ -127,17 +127,24 @@ def test_distinct_run_names_never_share_a_folder():
     assert len({safe_name(n) for n in names}) == len(set(names))
 
 
-@pytest.mark.filterwarnings("error::pytest.PytestUnraisableExceptionWarning")  # orbax's stray callbacks: none
-def test_damaged_checkpoint_falls_back_to_the_one_before_and_force_removes_old_ones(tmp_path, capsys):
-    config = small_config(**TINY)
+def _full_and_cut(config, tmp_path, rounds: int) -> dict:
+    """The summary of run r of `config` uninterrupted (in tmp_path/full), and r cut after `rounds` rounds
+    with a checkpoint each round (in tmp_path)."""
     full = run_group([Cell("r", config)], tmp_path / "full", progress=False)[0]
 
     def interrupt(done):
-        if done == 3:
+        if done == rounds:
             raise KeyboardInterrupt
 
     with pytest.raises(Interrupted):
         run_group([Cell("r", config)], tmp_path, progress=False, checkpoint_every=1, on_chunk=interrupt)
+    return full
+
+
+@pytest.mark.filterwarnings("error::pytest.PytestUnraisableExceptionWarning")  # orbax's stray callbacks: none
+def test_damaged_checkpoint_falls_back_to_the_one_before_and_force_removes_old_ones(tmp_path, capsys):
+    config = small_config(**TINY)
+    full = _full_and_cut(config, tmp_path, 3)
     kept = tmp_path / "r" / "checkpoint"
     assert sorted(p.name for p in kept.iterdir() if p.name.isdigit()) == ["2", "3"]
     for blob in (kept / "3").rglob("*"):
@@ -555,14 +562,7 @@ def test_a_run_recorded_before_a_field_existed_resumes_where_that_field_holds_it
     from fdrl_jax.config import Config
 
     config = small_config(**TINY)
-    full = run_group([Cell("r", config)], tmp_path / "full", progress=False)[0]
-
-    def interrupt(done):
-        if done == 1:
-            raise KeyboardInterrupt
-
-    with pytest.raises(Interrupted):
-        run_group([Cell("r", config)], tmp_path, progress=False, checkpoint_every=1, on_chunk=interrupt)
+    full = _full_and_cut(config, tmp_path, 1)
     meta_path = tmp_path / "r" / "config.json"
     meta = json.loads(meta_path.read_text())
     del meta["config"]["td3"]["update_order"]
