@@ -112,10 +112,14 @@ def _check_named_run(root: Path, name: str | None) -> None:
 
 
 def _taken(folder: RunFolder, name: str, config: Config) -> bool:
-    """The folder holds another run: another configuration, or another name that the disk folded into it."""
+    """The folder holds another run: another configuration, or another name that the disk folded into it,
+    or files that no run wrote. What a run killed before its config.json leaves is this run's to redo."""
+    if not folder.path.exists():
+        return False
     recorded = folder.recorded_config()
-    return folder.path.exists() and (recorded is None or not same_config(recorded, config.to_dict())
-                                     or folder.recorded_name() not in (None, name))
+    if recorded is None:
+        return folder.foreign_files()
+    return not same_config(recorded, config.to_dict()) or folder.recorded_name() not in (None, name)
 
 
 def run(config: Config, out_root: str | Path = "runs", name: str | None = None, console: Console | None = None,

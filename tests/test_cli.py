@@ -199,6 +199,10 @@ def test_small_run_writes_config_metrics_and_summary(tmp_path):
     assert main(argv[:5] + TINY_ARGV + ["--no-progress"]) == 0
     assert (tmp_path / "r-1" / "summary.json").exists()
     assert json.loads((run / "summary.json").read_text()) == summary
+    # what a run killed before its config.json leaves (an empty checkpoint folder) is the rerun's own folder
+    (tmp_path / "k" / "checkpoint").mkdir(parents=True)
+    assert main(argv[:3] + ["--name", "k"] + TINY_ARGV + ["--no-progress"]) == 0
+    assert (tmp_path / "k" / "summary.json").exists() and not (tmp_path / "k-1").exists()
 
 
 @pytest.mark.parametrize("sig,status", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
