@@ -83,15 +83,15 @@ def base_label(label: str) -> str | None:
     return None
 
 
-def schedule_difference(a: dict, b: dict, prefix: str = "") -> list[str]:
-    """The config fields outside METHOD_FIELDS on which two recorded configs differ, dotted."""
+def schedule_difference(a: dict, b: dict, prefix: str = "", ignore: set[str] = METHOD_FIELDS) -> list[str]:
+    """The config fields outside `ignore` (top-level names) on which two recorded configs differ, dotted."""
     out = []
     for key in sorted(set(a) | set(b)):
-        if not prefix and key in METHOD_FIELDS:
+        if not prefix and key in ignore:
             continue
         va, vb = a.get(key), b.get(key)
         if isinstance(va, dict) and isinstance(vb, dict):
-            out += schedule_difference(va, vb, f"{prefix}{key}.")
+            out += schedule_difference(va, vb, f"{prefix}{key}.", ignore)
         elif va != vb:
             out.append(prefix + key)
     return out
@@ -106,17 +106,16 @@ def pair_runs(runs: list[dict]) -> tuple[list[tuple[dict, dict]], list[str]]:
 
     A run is matched on its table, task and setting; its baseline is a run of the bare label with the
     same settings (in a sweep, the one of its own values)."""
-    key = _cell_key
     baselines: dict[tuple, list[dict]] = {}
     for r in runs:
         if base_label(r["label"]) is None:
-            baselines.setdefault(key(r, r["label"]), []).append(r)
+            baselines.setdefault(_cell_key(r, r["label"]), []).append(r)
     pairs, notes = [], []
     for r in runs:
         base = base_label(r["label"])
         if base is None:
             continue
-        candidates = baselines.get(key(r, base), [])
+        candidates = baselines.get(_cell_key(r, base), [])
         if not candidates:
             notes.append(f"{r['cell']['row']} on {r['cell']['column']}: no {base} run to compare with")
             continue
@@ -138,17 +137,6 @@ def partner(run: dict, candidates: list[dict]) -> tuple[dict, list[str]]:
     return candidates[0], schedule_difference(candidates[0]["config"], run["config"])
 
 
-def _swept(a: dict, b: dict, prefix: str = "") -> bool:
-    """Whether two recorded configs differ in a field other than NOT_SWEPT's."""
-    for key in set(a) | set(b):
-        va, vb = a.get(key), b.get(key)
-        if not prefix and key in NOT_SWEPT:
-            continue
-        if (_swept(va, vb, f"{key}.") if isinstance(va, dict) and isinstance(vb, dict) else va != vb):
-            return True
-    return False
-
-
 def sweep_pairs(runs: list[dict]) -> list[tuple[dict, dict]]:
     """(first, other) for each run of a sweep but its first, in the report's order: runs of one label and
     task whose configs differ, outside the paper's tables (where a grid records its swept values as the
@@ -157,7 +145,8 @@ def sweep_pairs(runs: list[dict]) -> list[tuple[dict, dict]]:
     for r in runs:
         key = _cell_key(r, r["label"])
         sweeps.setdefault(key if r["cell"]["table"] is not None else (None, key[1], key[3]), []).append(r)
-    return [(group[0], r) for group in sweeps.values() for r in group[1:] if _swept(group[0]["config"], r["config"])]
+    return [(group[0], r) for group in sweeps.values() for r in group[1:]
+            if schedule_difference(group[0]["config"], r["config"], ignore=NOT_SWEPT)]
 
 
 def comparisons(runs: list[dict]) -> tuple[list[Comparison], list[str]]:
