@@ -8,7 +8,7 @@
 # K = 5 and 500: benchmarks/profile_env.py's rows with the traces' summary; the jax.profiler traces
 # themselves, tens of MB, go to TRACES, default runs/traces) or hostcall TASK... (Ours+QAvg at K = 5, 1 and
 # 5 seeds, through jax.pure_callback (FDRL_PURE_CALLBACK=1), the pipeline's host call, and that with
-# `--update-order sample-first` (the physics beside the update), alternated three times). Each step has its own limit (timeout's SIGTERM lets a run
+# `--update-order sample-first` (the physics beside the update), alternated ALTERNATIONS times, default 3). Each step has its own limit (timeout's SIGTERM lets a run
 # finish its round and checkpoint). SMALL=1 shrinks every size, to check the script on a CPU.
 set -uo pipefail
 part=${1:?part: bench TASK..., hostcall TASK..., curve LIMIT or profile TASK...}
@@ -74,7 +74,7 @@ case $part in
     ;;
   hostcall)  # jax.pure_callback, the pipeline's host call, and that with the physics beside the update
     for task in "$@"; do
-      for i in 1 2 3; do
+      for ((i = 1; i <= ${ALTERNATIONS:-3}; i++)); do
         FDRL_PURE_CALLBACK=1 bench "$task-pure-$i" "${LIMIT_SMALL:-240}" "$task" "$k1" "1,$seeds" --backend mujoco
         bench "$task-direct-$i" "${LIMIT_SMALL:-240}" "$task" "$k1" "1,$seeds" --backend mujoco
         bench "$task-ahead-$i" "${LIMIT_SMALL:-240}" "$task" "$k1" "1,$seeds" --backend mujoco \
