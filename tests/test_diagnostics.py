@@ -86,6 +86,7 @@ def test_diagnostics_of_a_sparse_round_stay_in_their_ranges(diagnosed_runs):
     assert np.all(np.isfinite(m["client_return"])) and np.all(np.isfinite(m["eval_return_unpruned"]))
 
 
+@pytest.mark.slow  # a program of one client of its own; the diagnostics' ranges are checked above
 def test_one_clients_global_model_is_its_own_model_pruned_of_nothing():
     # one client: the aggregate is its model, and pruning it back to its own budgets keeps every weight
     config = small_config(clients=1, rounds=3, diagnose_returns=True)

@@ -323,6 +323,7 @@ def test_ctrl_c_in_bench_keeps_the_rows_measured_and_exits_130(tmp_path, capsys,
     assert [p.name for p in tmp_path.iterdir()] == ["bench.json"]  # no temporary file left beside it
 
 
+@pytest.mark.slow  # the benchmarks' FLOP model: it compiles every piece of the update
 def test_flop_model_matches_hand_count_and_roofline_bound():
     from experiments.roofline import matmul_flops, roofline, update_cost
 
@@ -344,6 +345,7 @@ def test_flop_model_matches_hand_count_and_roofline_bound():
     assert roofline(cost, "cpu") is None
 
 
+@pytest.mark.slow  # the benchmarks' profile of the pieces, each compiled and timed
 def test_profile_times_every_piece_of_the_model_and_each_piece_does_its_work():
     import jax
     import numpy as np

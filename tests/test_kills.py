@@ -111,6 +111,7 @@ def test_a_run_killed_before_any_change_on_disk_continues_to_the_uninterrupted_m
     _killed_and_continued(_run_argv(out), out, run_reference, at)
 
 
+@pytest.mark.slow  # a grid's two groups and a killed rerun: the fast tier kills runs (above)
 def test_a_grid_killed_in_its_second_group_resumes_that_group_and_skips_the_first(grid_reference, tmp_path):
     out = tmp_path / "out"
     changes = grid_reference[1]

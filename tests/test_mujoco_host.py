@@ -170,6 +170,7 @@ def test_a_step_submitted_ahead_is_collected_bit_for_bit_and_others_are_computed
     assert host.recomputed == recomputed + 1 and not host._pending
 
 
+@pytest.mark.slow  # two hopper runs; a submission collected and a stale one dropped are the fast tier's
 def test_sample_first_steps_the_physics_beside_the_update_and_writes_the_serial_runs_metrics(tmp_path, monkeypatch):
     """Sample-first on MuJoCo C submits each step's physics before the update and collects them after:
     every collection finds its step, and the run writes the metrics of the same order with the host step

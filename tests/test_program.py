@@ -8,6 +8,7 @@ from pathlib import Path
 
 import jax
 import numpy as np
+import pytest
 
 from experiments.cli import main
 from fdrl_jax import TD3Config, make_program
@@ -38,6 +39,7 @@ def test_the_readme_snippet_runs_and_matches_fdrl_run(tmp_path, capsys):
     np.testing.assert_array_equal(np.asarray([last[0], last[1]], np.float32), np.asarray(metrics["eval_return"][:, 1]))
 
 
+@pytest.mark.slow  # the README's snippet (above) runs the same parts through the program's chunk
 def test_the_programs_pure_parts_compose_into_the_same_rounds():
     # one run's run_init and run_round, jitted by the caller: the rounds that the program's chunk runs
     config = small_config(method="Ours+QAvg", seeds=1, clients=2, rounds=2, chunk_rounds=2, local_steps=5,

@@ -26,7 +26,8 @@ def _fake_devices(n: int) -> dict:
 # Ours+QAvg: averaging, top-k pruning and AM over 1 (the sharded path, bit-equal), 2, 4 and 8 devices (down
 # to one client each), and FRD's distillation of a sharded set of clients: each count a program of its own,
 # in the slow tier. The fast tier compares TINY's QAvg over 2 devices with one device (the sharded resume
-# test below) and shards FRD over two processes (test_two_processes_over_loopback_equal_one_process).
+# test below); FRD over two processes (test_two_processes_over_loopback_equal_one_process) and the bench of
+# the sharded path are the slow tier's: three processes compiling at once on CI's two cores.
 @pytest.mark.slow
 @pytest.mark.parametrize("method,counts", [("Ours+QAvg", "1,2,4,8"), ("FRD", "1,2,4,8")])
 def test_sharded_over_devices_matches_one_device_for_fedavg_and_distillation(method, counts):
@@ -64,6 +65,7 @@ def test_clients_must_divide_over_devices(tmp_path, capsys):
     assert json.loads(next(tmp_path.glob("*/summary.json")).read_text())["devices"] == 2
 
 
+@pytest.mark.slow
 def test_bench_times_the_sharded_path_beside_the_unsharded_one(tmp_path):
     out = tmp_path / "bench.json"
     # the FLOP model compiles every piece of the update; it is the same with or without sharding, and its
@@ -91,6 +93,7 @@ def test_multi_host_flags_are_checked(tmp_path, capsys, argv, message):
     assert message in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_two_processes_over_loopback_equal_one_process(tmp_path):
     import socket
 

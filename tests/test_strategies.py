@@ -149,7 +149,7 @@ def test_afedpg_orders_by_compute_time_and_calibrates_eta_to_the_median_norm():
 # Ours+FRL (QAvg's path with a sample-weighted mean, checked above), plain X (the same path without the two
 # wrappers) and the ablations ST+X and AM+X in the slow tier: each variant is a program of its own, 10-30 s
 # of compiling on 2 cores.
-FAST = {"Ours+AFedPG", "Ours+FRD", "Ours+FedKL"}
+FAST = {"Ours+AFedPG", "Ours+FedKL"}
 VARIANTS = [prefix + base if prefix + base in FAST else pytest.param(prefix + base, marks=pytest.mark.slow)
             for base in ("QAvg", "FRL", "AFedPG", "SCCD", "FRD", "FedKL") for prefix in ("", "ST+", "AM+", "Ours+")]
 
@@ -191,7 +191,8 @@ def test_qavg_keeps_or_empties_the_replay_buffers_after_a_round(reset):
     np.testing.assert_array_equal(state.clients.buffer.size, 0 if reset else 6)
 
 
-@pytest.mark.parametrize("method", ["Ours+QAvg", "Ours+FRD"])
+# Ours+FRD in the fast tier (also its one round of the test above); Ours+QAvg in the slow tier
+@pytest.mark.parametrize("method", [pytest.param("Ours+QAvg", marks=pytest.mark.slow), "Ours+FRD"])
 def test_a_shared_auxiliary_model_is_the_global_ones_after_each_round_where_weights_are_shared(method):
     config = small_config(method=method, rounds=2, local_steps=8, td3=TD3Config(hidden=8, batch_size=4, warmup_steps=4),
                           aux=AuxConfig(share="aggregate"))
