@@ -5,7 +5,8 @@ Box2D has no JAX port, so LunarLanderContinuous and BipedalWalkerHardcore (and a
 host-side pool. The JAX side holds only a handle (int32) per environment; `jax.experimental.io_callback`
 opens, steps and auto-resets them, so the round stays one compiled call. Under the runs and clients
 vmaps there is one host call per env step for all of them (`batched_io_callback`), which steps each
-environment in turn, in (run, client) order, with its own handle, action and parameters.
+environment with its own handle, action and parameters: in turn, or spread over worker processes
+(`envs.host_pool`, the same results).
 
 Per-client physical parameters are applied on the host at every episode reset: the parameters of the
 new episode are drawn in JAX (`DynamicEnv`) and passed with every step, the host uses them only when the
@@ -13,7 +14,7 @@ episode ends.
 """
 from __future__ import annotations
 
-import threading
+import functools
 import warnings
 from dataclasses import dataclass
 from typing import Any, Callable, Mapping
@@ -23,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs.base import Task, TaskUnavailable
+from envs.host_pool import EnvPool
 
 NEEDS_BOX2D = "needs Box2D: pip install -e '.[box2d]' in the fdrl_jax checkout (or: pip install box2d pygame)"
 
@@ -33,51 +35,6 @@ def _gymnasium():
     except ImportError as e:  # pragma: no cover - gymnasium is a dependency
         raise TaskUnavailable("gymnasium", "needs gymnasium: pip install gymnasium") from e
     return gymnasium
-
-
-class EnvPool:
-    """Host-side environments by handle. `apply(env, params)` sets an episode's physics before reset."""
-
-    def __init__(self, make: Callable[[], Any], apply: Callable[[Any, Mapping[str, float]], None]):
-        self._make, self._apply = make, apply
-        self._envs: list[Any] = []
-        self._lock = threading.Lock()
-
-    def __len__(self) -> int:
-        return len(self._envs)
-
-    def _reset(self, env, seed: int, params: Mapping[str, float]) -> np.ndarray:
-        self._apply(env, params)
-        obs, _ = env.reset(seed=int(seed))
-        return np.asarray(obs, np.float32)
-
-    def open(self, handle, seed, params):
-        """Reset environment `handle` (a new one when handle < 0); returns (handle, obs)."""
-        with self._lock:
-            h = int(handle)
-            if h < 0:
-                self._envs.append(self._make())
-                h = len(self._envs) - 1
-            env = self._envs[h]
-        return np.int32(h), self._reset(env, seed, {k: float(v) for k, v in params.items()})
-
-    def step(self, handle, action, time_up, seed, next_params):
-        """Step; on termination or time-up reset with the next episode's parameters.
-        Returns (reward, next_obs, terminated, truncated, obs after the reset or next_obs)."""
-        env = self._envs[int(handle)]
-        obs, reward, terminated, truncated, _ = env.step(np.asarray(action, np.float64))
-        truncated = bool(truncated or time_up) and not terminated
-        next_obs = np.asarray(obs, np.float32)
-        after = next_obs
-        if terminated or truncated:
-            after = self._reset(env, seed, {k: float(v) for k, v in next_params.items()})
-        return (np.float32(reward), next_obs, np.bool_(terminated), np.bool_(truncated), after)
-
-    def close(self) -> None:
-        with self._lock:
-            for env in self._envs:
-                env.close()
-            self._envs.clear()
 
 
 def batched_io_callback(host_fn: Callable, shapes, *args):
@@ -110,18 +67,6 @@ def _batched_call(host_fn: Callable, shapes, batch: tuple[int, ...]):
     return call
 
 
-def _each(fn: Callable) -> Callable:
-    """`fn` of one environment's arguments, applied to each element of a leading batch axis in turn;
-    the results stacked."""
-
-    def batched(*args):
-        n = len(jax.tree.leaves(args)[0])
-        results = [fn(*jax.tree.map(lambda a, i=i: a[i], args)) for i in range(n)]
-        return tuple(np.stack(r) for r in zip(*results))
-
-    return batched
-
-
 def _seed(key: jax.Array) -> jax.Array:
     return jax.random.randint(key, (), 0, np.iinfo(np.int32).max, dtype=jnp.int32)
 
@@ -137,13 +82,13 @@ class HostTask(Task):
     def open(self, key, params, handle=None):
         h = jnp.asarray(-1 if handle is None else handle, jnp.int32)
         shapes = (jax.ShapeDtypeStruct((), jnp.int32), jax.ShapeDtypeStruct((self.obs_dim,), jnp.float32))
-        return batched_io_callback(_each(self.pool.open), shapes, h, _seed(key), dict(params))
+        return batched_io_callback(self.pool.open, shapes, h, _seed(key), dict(params))
 
     def host_step(self, handle, action, time_up, key, next_params):
         obs = jax.ShapeDtypeStruct((self.obs_dim,), jnp.float32)
         flag = jax.ShapeDtypeStruct((), jnp.bool_)
         shapes = (jax.ShapeDtypeStruct((), jnp.float32), obs, flag, flag, obs)
-        return batched_io_callback(_each(self.pool.step), shapes, handle, action, time_up, _seed(key),
+        return batched_io_callback(self.pool.step, shapes, handle, action, time_up, _seed(key),
                                    dict(next_params))
 
 
@@ -250,7 +195,7 @@ def make_host_task(
     max_action: float,
     max_episode_steps: int,
     nominal: Mapping[str, float] | None = None,
-    apply: Callable[[Any, Mapping[str, float]], None] = lambda env, params: None,
+    apply: Callable[[Any, Mapping[str, float]], None] | None = None,
     varied: tuple[str, ...] | None = None,
     default_local_steps: int = 1000,
     default_rounds: int = 100,
@@ -272,8 +217,17 @@ def make_host_task(
         default_rounds=default_rounds,
         td3_defaults=dict(td3_defaults or {}),
         prepare=lambda: make().close(),
-        pool=EnvPool(make, apply),
+        pool=EnvPool(make, apply or _no_physics),
     )
+
+
+def _no_physics(env, params) -> None:
+    del env, params
+
+
+def _gym_unwrapped(env_id: str, kwargs: Mapping[str, Any]):
+    """gymnasium's environment without its wrappers: the run's own time limit applies, not gymnasium's."""
+    return _gymnasium().make(env_id, **kwargs).unwrapped
 
 
 def gymnasium_task(env_id: str, **kwargs) -> HostTask:
@@ -296,7 +250,7 @@ def gymnasium_task(env_id: str, **kwargs) -> HostTask:
         raise TaskUnavailable(env_id, "has no continuous action space symmetric about 0 with one bound; TD3 needs one")
     return make_host_task(
         name=f"gym:{env_id}",
-        make=lambda: gym.make(env_id, **kwargs).unwrapped,  # our time limit, not gymnasium's wrapper
+        make=functools.partial(_gym_unwrapped, env_id, kwargs),  # a function that pickles, for host workers
         obs_dim=int(np.prod(obs_space.shape)),
         act_dim=int(np.prod(space.shape)),
         max_action=float(space.high[0]),

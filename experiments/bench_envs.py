@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 
 import envs
+from envs.host_pool import host_workers, worker_count
 from fdrl_jax.config import EnvConfig
 from fdrl_jax.sharding import CLIENTS
 from experiments.run_folder import write_json
@@ -71,18 +72,32 @@ def bench_env(task: str, batch: int, steps: int, repeats: int = 5, env_config: E
     }
 
 
+def _bench_host(task: str, batch: int, steps: int, repeats: int, workers: int | str) -> dict:
+    """`bench_env` of a host task with its new environments spread as `workers` says (envs.host_pool)."""
+    with host_workers(workers):
+        row = bench_env(task, batch, steps, repeats)
+    count = worker_count(workers, batch)
+    return {**row, "backend": f"host, {count} workers" if count else "host", "host_workers": count}
+
+
 def main_bench(tasks: list[str], batches: list[int], steps: int, repeats: int, out: str | None,
-               backends: tuple[str, ...] = ("mjx", "mujoco")) -> list[dict]:
-    """Each task at each batch size, the MuJoCo tasks on each of `backends` side by side."""
+               backends: tuple[str, ...] = ("mjx", "mujoco"), host_workers: tuple = ("auto",)) -> list[dict]:
+    """Each task at each batch size, the MuJoCo tasks on each of `backends` and the host tasks with each
+    of `host_workers` (`fdrl run --host-workers`), side by side."""
     from rich.console import Console
     from rich.table import Table
 
     console = Console()
     rows = []
     for task in tasks:
-        for batch, backend in itertools.product(batches, backends if task in envs.MUJOCO_TASKS else ["auto"]):
-            n = steps if task in envs.MUJOCO_TASKS else steps * 10  # classic steps are ~1000x cheaper
-            row = bench_env(task, batch, n, repeats, EnvConfig(backend=backend))
+        host = envs.make_task(task).host
+        for batch, variant in itertools.product(batches, host_workers if host else backends if task in
+                                                envs.MUJOCO_TASKS else ["auto"]):
+            if host:
+                row = _bench_host(task, batch, steps, repeats, variant)
+            else:
+                n = steps if task in envs.MUJOCO_TASKS else steps * 10  # classic steps are ~1000x cheaper
+                row = bench_env(task, batch, n, repeats, EnvConfig(backend=variant))
             rows.append(row)
             console.print(f"{task:>14} {row['backend']:>6} batch {batch:5d}: {row['env_steps_per_s']:12.0f} steps/s  "
                           f"({row['step_ms']:.3f} ms/step, spread {row['spread']:.1%})  compile {row['compile_s']:.1f} s")

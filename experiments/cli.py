@@ -8,15 +8,15 @@ what is allowed; nothing is written before the whole configuration has been vali
 from __future__ import annotations
 
 import argparse
-import os
 import signal
 import sys
 from pathlib import Path
-from typing import Any, Callable
 
 from fdrl_jax.config import Config, ConfigError, validate
 from fdrl_jax.flags import OneLineParser, add_dataclass_flags, build_dataclass
 from experiments import flag_types as ft
+from experiments.cli_bench import (add_bench, add_bench_envs, add_host_workers, bench_envs, bench_learner,
+                                    os_error)
 
 
 def _run_control(p: argparse.ArgumentParser, out_default: str) -> None:
@@ -33,6 +33,7 @@ def _run_control(p: argparse.ArgumentParser, out_default: str) -> None:
                    help="compile each program and print its compile time and device memory; run and write nothing")
     p.add_argument("--devices", type=ft.positive_int, default=None, metavar="N",
                    help="shard the clients over N devices (default: all of them when there are several)")
+    add_host_workers(p)
     p.add_argument("--coordinator", type=ft.address, default=None, metavar="HOST:PORT",
                    help="multi-host: process 0's address (else JAX_COORDINATOR_ADDRESS, or the cluster's own)")
     p.add_argument("--num-processes", type=ft.positive_int, default=None, help="multi-host: number of processes")
@@ -75,7 +76,7 @@ def _parser() -> OneLineParser:
     parser.add_argument("--version", action="version", version=_version())
     sub = parser.add_subparsers(dest="command", parser_class=OneLineParser,
                                 metavar="{run,table,grid,report,bench,bench-envs}")
-    for add in (_add_run, _add_table, _add_grid, _add_report, _add_bench, _add_bench_envs):
+    for add in (_add_run, _add_table, _add_grid, _add_report, add_bench, add_bench_envs):
         add(sub)
     parser.commands = sub.choices  # main: an unknown flag is reported by its command's parser
     return parser
@@ -127,60 +128,6 @@ def _add_report(sub) -> None:
     report.add_argument("--no-plots", action="store_true")
 
 
-def _add_bench(sub) -> None:
-    """`fdrl bench`: the learner's client-updates/s."""
-    learner = sub.add_parser("bench", help="client-updates/s, compile time and memory of the learner",
-                             description="Times the clients' local phase (env step + full update, incl. AM and "
-                             "masks) for each client count and number of batched seeds; see experiments/bench.py.")
-    learner.add_argument("--task", default="pendulum", help="any task of fdrl run (default: pendulum)")
-    learner.add_argument("--method", default="Ours+QAvg", help="a label of fdrl run (default: Ours+QAvg)")
-    learner.add_argument("--clients", type=ft.positive_ints, default="5,50,500", help="comma list (default: 5,50,500)")
-    learner.add_argument("--seeds", type=ft.positive_ints, default="1", help="comma list of batched seeds (default: 1)")
-    learner.add_argument("--steps", type=ft.positive_int, default=100, help="local steps per timed call (default: 100)")
-    learner.add_argument("--repeats", type=ft.positive_int, default=5, help="timed calls (default: 5)")
-    learner.add_argument("--hidden", type=ft.positive_int, default=256, help="network width (default: 256)")
-    learner.add_argument("--batch-size", type=ft.positive_int, default=256, help="minibatch (default: 256)")
-    learner.add_argument("--update-order", default="insert-first", metavar="ORDER",
-                         help="TD3's order of storing a step and sampling its update: insert-first (default) or "
-                         "sample-first, which steps host physics (MuJoCo C) beside the update")
-    learner.add_argument("--plain", action="store_true", help="also time plain TD3 (no ST, no AM), side by side")
-    learner.add_argument("--backend", type=ft.backends, default="auto",
-                         help="comma list of physics engines of the MuJoCo tasks, timed side by side "
-                         "(auto, mjx, mujoco, ...; default: auto, the faster for each batch)")
-    learner.add_argument("--peer", type=ft.non_negative_int, default=0, metavar="N",
-                         help="also time stable-baselines3's TD3, N agents one after another (the bench extra)")
-    learner.add_argument("--peer-steps", type=ft.positive_int, default=1000,
-                         help="timed steps per SB3 agent (default: 1000)")
-    learner.add_argument("--devices", type=ft.positive_ints, default=None,
-                         help="comma list: also time the sharded code path over that many devices")
-    learner.add_argument("--pieces", type=ft.positive_ints, default=None, metavar="K",
-                         help="comma list of client counts at which to also time each piece of the update "
-                         "alone: where the time goes (experiments/bench_pieces.py)")
-    learner.add_argument("--out", type=ft.json_file, default=None, help="JSON file for the rows")
-
-
-def _add_bench_envs(sub) -> None:
-    """`fdrl bench-envs`: the environments' steps/s."""
-    bench = sub.add_parser(
-        "bench-envs",
-        help="environment steps per second and compile time per task and batch size",
-        description="Times DynamicEnv.step (physics, auto-reset, per-client parameters) vmapped over a batch "
-        "of environments and scanned in one jitted call; median of repeats after a warm-up.",
-    )
-    bench.add_argument("--tasks", type=ft.task_names,
-                       default="pendulum,cartpole,halfcheetah,hopper,walker2d,ant,humanoid",
-                       help="comma list of tasks (default: the classic and MuJoCo tasks)")
-    bench.add_argument("--batches", type=ft.positive_ints, default="5,128,2048",
-                       help="comma list (default: 5,128,2048)")
-    bench.add_argument("--steps", type=ft.positive_int, default=100,
-                       help="steps per timed call for MuJoCo; 10x for the classic tasks (default: 100)")
-    bench.add_argument("--repeats", type=ft.positive_int, default=5, help="timed calls (default: 5)")
-    bench.add_argument("--backend", type=ft.backends, default="mjx,mujoco",
-                       help="comma list of physics engines of the MuJoCo tasks, timed side by side (default: "
-                       "mjx,mujoco; also generalized, positional, spring)")
-    bench.add_argument("--out", type=ft.json_file, default=None, help="JSON file for the rows")
-
-
 def _version() -> str:
     """fdrl_jax's version and those of the packages its numbers depend on (read from the installed
     metadata: nothing is imported)."""
@@ -198,8 +145,8 @@ def _version() -> str:
 
 
 # the flags of `fdrl run`, `table` and `grid` that say how to run, not what
-_CONTROL = ("no_progress", "force", "resume", "checkpoint_every", "tensorboard", "devices", "coordinator",
-            "num_processes", "process_id", "coordinator_timeout", "compile_only")
+_CONTROL = ("no_progress", "force", "resume", "checkpoint_every", "tensorboard", "devices", "host_workers",
+            "coordinator", "num_processes", "process_id", "coordinator_timeout", "compile_only")
 
 
 def run_config(argv: list[str]) -> Config:
@@ -246,9 +193,9 @@ def _main(argv: list[str] | None) -> int:
     if command in ("bench", "bench-envs") and (why := ft.platform_error()):
         parser.commands[command].error(f"JAX_PLATFORMS: {why}")
     if command == "bench-envs":
-        return _bench_envs(args)
+        return bench_envs(args)
     if command == "bench":
-        return _bench_learner(args)
+        return bench_learner(args)
     if command == "report":
         return _report(args["folder"], args["out"], args["iqm"], not args["no_plots"])
     control = {k: args.pop(k) for k in _CONTROL}
@@ -291,6 +238,7 @@ def _run(prog: str, control: dict, name: str | None, config: Config | None, cell
     a refusal or a failed run is one line."""
     # heavy imports only after the arguments are known to be good
     from envs import TaskUnavailable
+    from envs.host_pool import host_workers
     from experiments.cells import Cell, Interrupted, RunError
     from experiments.runner import compile_groups, run, run_cells
 
@@ -302,18 +250,19 @@ def _run(prog: str, control: dict, name: str | None, config: Config | None, cell
                      control["coordinator_timeout"])
         if why := ft.platform_error():
             raise ConfigError("JAX_PLATFORMS", why)
-        if control["compile_only"]:
-            _, errors = compile_groups(cells or [Cell(name or "run", config)], control["devices"])
-            return max((e.code for e in errors), default=0)
-        if cells is None:
-            run(config, out, name, **kw)
-            return 0
-        _, errors = run_cells(cells, out, **kw)
+        with host_workers(control["host_workers"]):
+            if control["compile_only"]:
+                _, errors = compile_groups(cells or [Cell(name or "run", config)], control["devices"])
+                return max((e.code for e in errors), default=0)
+            if cells is None:
+                run(config, out, name, **kw)
+                return 0
+            _, errors = run_cells(cells, out, **kw)
     except (TaskUnavailable, RunError, ConfigError) as err:
         sys.stderr.write(f"{prog}: error: {err}\n")
         return getattr(err, "code", 2)
     except OSError as err:  # a full disk, a folder made read-only mid-run: what was written before stays
-        sys.stderr.write(f"{prog}: error: {_os_error(err)}\n")
+        sys.stderr.write(f"{prog}: error: {os_error(err)}\n")
         return 2
     except Interrupted as err:
         sys.stderr.write(f"{prog}: {'SIGTERM: ' if err.signum == signal.SIGTERM else ''}{err}\n")
@@ -324,58 +273,6 @@ def _run(prog: str, control: dict, name: str | None, config: Config | None, cell
     if report:  # also after a failed group: the report holds the cells that finished
         _report(out, None, False, True)
     return max((e.code for e in errors), default=0)
-
-
-def _bench_envs(args: dict) -> int:
-    from envs import TaskUnavailable
-    from experiments.bench_envs import main_bench
-
-    return _bench("fdrl bench-envs", args["out"], (TaskUnavailable,), lambda: main_bench(
-        args["tasks"], args["batches"], args["steps"], args["repeats"], args["out"], args["backend"]))
-
-
-def _bench_learner(args: dict) -> int:
-    from fdrl_jax.config import EnvConfig, TD3Config
-
-    try:
-        config = validate(Config(task=args["task"], method=args["method"], env=EnvConfig(backend=args["backend"][0]),
-                                 td3=TD3Config(hidden=args["hidden"], batch_size=args["batch_size"],
-                                               update_order=args["update_order"])))
-    except ConfigError as err:
-        sys.stderr.write(f"fdrl bench: error: {err}\n")
-        return 2
-    from envs import TaskUnavailable
-    from experiments.bench import main_bench
-    from experiments.bench_sb3 import PeerUnavailable
-    from fdrl_jax.sharding import ShardingError
-
-    return _bench("fdrl bench", args["out"], (TaskUnavailable, PeerUnavailable, ShardingError, ConfigError),
-                  lambda: main_bench(config, args["clients"], args["seeds"], args["steps"], args["repeats"],
-                                     args["plain"], args["out"], args["peer"], args["peer_steps"], args["devices"],
-                                     args["pieces"], args["backend"]))
-
-
-def _os_error(err: OSError) -> str:
-    return f"{err.filename}: {err.strerror}" if err.filename and err.strerror else str(err)
-
-
-def _bench(prog: str, out: str | None, refused: tuple[type[Exception], ...], measure: Callable[[], Any]) -> int:
-    """Run a benchmark: an error of `refused` (a task or peer not available here, ...) is one line and
-    status 2; so are Ctrl-C (130) and a failed write, which say where the rows measured before it are
-    (`out` is rewritten whole after each row, by rename)."""
-    try:
-        measure()
-    except refused as err:
-        sys.stderr.write(f"{prog}: error: {err}\n")
-        return 2
-    except (KeyboardInterrupt, OSError) as err:
-        kept = f"; the rows measured before it are in {out}" if out and Path(out).exists() else ""
-        if isinstance(err, KeyboardInterrupt):
-            sys.stderr.write(f"{prog}: interrupted{kept}\n")
-            return 130
-        sys.stderr.write(f"{prog}: error: {_os_error(err)}{kept}\n")
-        return 2
-    return 0
 
 
 def _report(folder, out, iqm, plots) -> int:

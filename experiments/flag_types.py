@@ -132,6 +132,24 @@ def positive_int(text: str) -> int:
     return _integer(text, 1)
 
 
+def workers(text: str) -> int | str:
+    """auto, or an integer >= 0."""
+    if text == "auto":
+        return text
+    try:
+        return non_negative_int(text)
+    except argparse.ArgumentTypeError:
+        raise argparse.ArgumentTypeError(f"expected auto or an integer in [0, 2**31), got {text!r}") from None
+
+
+def workers_list(text: str) -> list[int | str]:
+    try:
+        return [workers(t) for t in text.split(",")]
+    except argparse.ArgumentTypeError:
+        raise argparse.ArgumentTypeError(f"expected auto or integers in [0, 2**31) separated by commas, "
+                                         f"got {text!r}") from None
+
+
 def positive_ints(text: str) -> list[int]:
     try:
         return [positive_int(t) for t in text.split(",")]

@@ -118,7 +118,7 @@ def test_host_task_steps_inside_jit_with_each_clients_parameters(name):
     for c in range(clients):
         params = {k: v[c] for k, v in first.params.items()}
         if task.nominal:  # the host environment carries this client's episode physics
-            host_env = task.pool._envs[int(handles[c])]
+            host_env = task.pool.env(handles[c])
             for k, v in params.items():
                 assert host_env.physics[k] == pytest.approx(float(v), rel=1e-6)
         make = make_lunar_lander if name == "lunarlander" else (lambda: gym.make("Pendulum-v1").unwrapped)
@@ -170,6 +170,12 @@ def test_short_run_of_each_classic_and_box2d_task(tmp_path, task, monkeypatch):
     assert summary["task"] == task and np.isfinite(summary["final_return_mean"])
     rows = [json.loads(line) for line in (tmp_path / "r" / "metrics.jsonl").read_text().splitlines()]
     assert [r["round"] for r in rows] == [0, 1] and all(np.isfinite(r["critic_loss"]) for r in rows)
+    if task == "lunarlander":  # its environments in two worker processes: the same run, to the last bit
+        argv = _tiny_argv(tmp_path, task, "--method", "QAvg", "--env.obs-noise", "0.5", "--host-workers", "2")
+        assert main([*argv, "--name", "w"]) == 0 and pool.workers == 2
+        assert envs.host_pool._setting == "auto"  # the command's own setting, not left to what follows
+        spread = [json.loads(line) for line in (tmp_path / "w" / "metrics.jsonl").read_text().splitlines()]
+        assert spread == rows
 
 
 def test_missing_box2d_is_a_clear_error(tmp_path, capsys, monkeypatch):
@@ -211,13 +217,10 @@ def test_paper_communication_periods_are_the_defaults():
 def test_host_task_makes_one_host_call_per_env_step_for_every_run_and_client(monkeypatch):
     task = make_task("gym:Pendulum-v1")
     calls = []  # per host call: which pool function, over how many environments
-    each = envs.host._each
-
-    def counted(fn):
-        batched = each(fn)
-        return lambda *args: calls.append((fn.__name__, len(args[0]))) or batched(*args)
-
-    monkeypatch.setattr(envs.host, "_each", counted)
+    for name in ("open", "step"):
+        fn = getattr(task.pool, name)
+        counted = lambda *args, fn=fn, name=name: calls.append((name, len(args[0]))) or fn(*args)
+        monkeypatch.setattr(task.pool, name, counted)
     env = DynamicEnv(task)
     runs, clients, steps = 2, 3, 4
     per_client = lambda f: jax.vmap(jax.vmap(f))

@@ -1,0 +1,239 @@
+"""Host-side gymnasium environments by handle, stepped in this process or spread over worker processes.
+
+A host task's environments (Box2D's, or any gymnasium id) are Python objects that JAX cannot hold: the
+program holds an int32 handle per environment and, at every env step, hands the host the whole batch of
+runs x clients at once (`envs.host`). Box2D and gymnasium's Python hold the GIL, so threads would step
+them one after the other; `EnvPool` spreads them over worker processes instead (`set_host_workers`),
+environment `h` living in worker `h % workers` for its whole life. Each environment sees the same calls
+in the same order wherever it lives, so the results are the same bits with or without workers.
+
+Where an environment lives is decided when it is made: "auto" (the default) puts a new batch in workers
+only where it holds at least `AUTO_FROM` environments and the machine has cores to spare, since a
+worker's start and its hand-offs (tens of µs each) would cost more than a few environments' steps.
+"""
+from __future__ import annotations
+
+import atexit
+import contextlib
+import multiprocessing
+import os
+import pickle
+import signal
+import threading
+import traceback
+from typing import Any, Callable, Mapping
+
+import numpy as np
+
+AUTO_FROM = 16  # environments in one call from which "auto" starts workers
+AUTO_PER_WORKER = 4  # and about this many environments per worker, at most one worker per spare core
+MAX_AUTO_WORKERS = 16
+_setting: int | str = "auto"
+
+
+def set_host_workers(workers: int | str) -> None:
+    """Where the host environments made from now on live: 0 in this process, N > 0 spread over N worker
+    processes, "auto" as the module says. Environments made before stay where they are."""
+    global _setting
+    if workers != "auto" and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 0):
+        raise ValueError(f"host_workers: got {workers!r}; allowed: auto or an integer >= 0")
+    _setting = workers
+
+
+@contextlib.contextmanager
+def host_workers(workers: int | str):
+    """`set_host_workers(workers)` within the block, the setting before it restored after."""
+    before = _setting
+    set_host_workers(workers)
+    try:
+        yield
+    finally:
+        set_host_workers(before)
+
+
+def worker_count(setting: int | str, n: int) -> int:
+    """The worker processes that `setting` gives a batch of `n` new environments."""
+    if setting != "auto":
+        return int(setting)
+    spare = (os.cpu_count() or 1) - 1
+    if n < AUTO_FROM or spare < 2:
+        return 0
+    return min(spare, MAX_AUTO_WORKERS, n // AUTO_PER_WORKER)
+
+
+class Envs:
+    """Environments by handle and the work of `open` and `step` on a batch of them: in this process, or
+    in a worker process for the handles it holds. `apply(env, params)` sets an episode's physics before
+    its reset."""
+
+    def __init__(self, make: Callable[[], Any], apply: Callable[[Any, Mapping[str, float]], None]):
+        self._make, self._apply = make, apply
+        self.envs: dict[int, Any] = {}
+
+    def _reset(self, env, seed, params: Mapping[str, float]) -> np.ndarray:
+        self._apply(env, params)
+        obs, _ = env.reset(seed=int(seed))
+        return np.asarray(obs, np.float32)
+
+    def open(self, handles, seeds, params):
+        """Resets environment `handles[i]` (made first where it is new) with seed i and the i-th physics."""
+        obs = []
+        for i, h in enumerate(int(h) for h in handles):
+            if h not in self.envs:
+                self.envs[h] = self._make()
+            obs.append(self._reset(self.envs[h], seeds[i], {k: float(v[i]) for k, v in params.items()}))
+        return (np.stack(obs),)
+
+    def step(self, handles, actions, time_up, seeds, next_params):
+        """Steps each environment; on termination or time-up resets it with the next episode's physics.
+        Returns (reward, next_obs, terminated, truncated, obs after the reset or next_obs), stacked."""
+        rows = []
+        for i, h in enumerate(int(h) for h in handles):
+            env = self.envs[h]
+            obs, reward, terminated, truncated, _ = env.step(np.asarray(actions[i], np.float64))
+            truncated = bool(truncated or time_up[i]) and not terminated
+            next_obs = after = np.asarray(obs, np.float32)
+            if terminated or truncated:
+                after = self._reset(env, seeds[i], {k: float(v[i]) for k, v in next_params.items()})
+            rows.append((np.float32(reward), next_obs, np.bool_(terminated), np.bool_(truncated), after))
+        return tuple(np.stack(column) for column in zip(*rows))
+
+    def close(self) -> None:
+        for env in self.envs.values():
+            env.close()
+        self.envs.clear()
+
+
+def _serve(conn, make, apply) -> None:
+    """A worker's loop: (operation, arguments) in, its results (or the error's traceback) out. Ctrl-C and
+    SIGTERM reach the whole process group: the run's process finishes its chunk on them, so its workers
+    keep serving it, and end when it closes the pool or is gone."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    envs = Envs(make, apply)
+    while True:
+        try:
+            op, args = conn.recv()
+        except EOFError:  # the pool's process is gone
+            op, args = "close", ()
+        if op == "close":
+            envs.close()
+            return
+        try:
+            conn.send(("ok", getattr(envs, op)(*args)))
+        except Exception:  # the pool raises it, named, in the program's process
+            conn.send(("error", traceback.format_exc()))
+
+
+class EnvPool:
+    """A host task's environments. `open` and `step` take one batch (a leading axis on every argument,
+    parameters as a dict of such arrays) and return stacked results; a handle < 0 in `open` makes a new
+    environment, numbered in the order of the calls and of the batch. Where a new batch's environments
+    live (this process, or the workers, started for the first batch that needs them) is decided when they
+    are made (`set_host_workers`), and kept."""
+
+    def __init__(self, make: Callable[[], Any], apply: Callable[[Any, Mapping[str, float]], None]):
+        self._make, self._apply = make, apply
+        self._local = Envs(make, apply)
+        self._owner = np.zeros(0, np.int64)  # per handle: its worker, or -1 for this process
+        self._workers: list = []  # (connection, process) each
+        self._lock = threading.Lock()
+
+    def __len__(self) -> int:
+        return len(self._owner)
+
+    @property
+    def workers(self) -> int:
+        return len(self._workers)
+
+    def env(self, handle: int):
+        """The environment of `handle`, where it lives in this process."""
+        return self._local.envs[int(handle)]
+
+    def open(self, handles, seeds, params):
+        """(handles, obs): each environment reset, new ones made for handles < 0."""
+        with self._lock:
+            handles = np.array(handles, np.int32).reshape(-1)
+            new = np.flatnonzero(handles < 0)
+            handles[new] = len(self._owner) + np.arange(len(new), dtype=np.int32)
+            self._owner = np.concatenate([self._owner, self._place(handles[new])])
+            return (handles, *self._spread("open", handles, seeds, params))
+
+    def step(self, handles, actions, time_up, seeds, next_params):
+        with self._lock:
+            return self._spread("step", np.asarray(handles).reshape(-1), actions, time_up, seeds, next_params)
+
+    def _place(self, new: np.ndarray) -> np.ndarray:
+        """The owners of the new handles `new`: the first `count` workers round robin (started where
+        fewer are running), where the setting asks for `count` workers for a batch of this size; else
+        this process."""
+        count = worker_count(_setting, len(new))
+        if count == 0 or len(new) == 0:
+            return np.full(len(new), -1)
+        if count > len(self._workers):
+            self._workers += self._start(count - len(self._workers))
+        return new.astype(np.int64) % count
+
+    def _start(self, count: int) -> list:
+        try:
+            pickle.dumps((self._make, self._apply))
+        except Exception as e:
+            raise ValueError(f"host_workers: {count} worker processes need the task's make and apply functions "
+                             f"to pickle (module-level functions); they do not ({e}); use 0") from e
+        ctx = multiprocessing.get_context("forkserver")  # a fork of this multi-threaded process could deadlock
+        ctx.set_forkserver_preload([self._make.__module__])  # each worker a fork of one that imported it
+        if not self._workers:  # before multiprocessing's own exit handler, which would wait on them
+            atexit.register(self.close)
+        workers = []
+        for _ in range(count):
+            parent, child = ctx.Pipe()
+            process = ctx.Process(target=_serve, args=(child, self._make, self._apply), daemon=True,
+                                  name="fdrl-host-env")
+            process.start()
+            child.close()
+            workers.append((parent, process))
+        return workers
+
+    def _spread(self, op: str, handles: np.ndarray, *args) -> tuple:
+        """`op` on every handle's environment where it lives; the results in the batch's order."""
+        owner = self._owner[handles]
+        if np.all(owner < 0):
+            return getattr(self._local, op)(handles, *args)
+        take = lambda a, idx: {k: np.asarray(v)[idx] for k, v in a.items()} if isinstance(a, Mapping) else np.asarray(a)[idx]
+        parts = {w: np.flatnonzero(owner == w) for w in np.unique(owner)}
+        for w, idx in parts.items():
+            if w >= 0:
+                self._workers[w][0].send((op, (handles[idx], *(take(a, idx) for a in args))))
+        results = None
+        for w, idx in parts.items():  # this process's own share first, while the workers step theirs
+            part = getattr(self._local, op)(handles[idx], *(take(a, idx) for a in args)) if w < 0 else self._receive(w)
+            if results is None:
+                results = tuple(np.empty((len(handles), *p.shape[1:]), p.dtype) for p in part)
+            for out, p in zip(results, part):
+                out[idx] = p
+        return results
+
+    def _receive(self, w: int) -> tuple:
+        conn, process = self._workers[w]
+        try:
+            status, value = conn.recv()
+        except EOFError:
+            process.join(1)
+            raise RuntimeError(f"host environment worker {w} ended (exit code {process.exitcode})") from None
+        if status == "error":
+            raise RuntimeError(f"host environment worker {w} failed:\n{value}")
+        return value
+
+    def close(self) -> None:
+        """Closes every environment and ends the workers; handles start from 0 again."""
+        with self._lock:
+            for conn, process in self._workers:
+                try:
+                    conn.send(("close", ()))
+                except OSError:
+                    pass
+                process.join(5)
+                if process.is_alive():
+                    process.kill()
+            self._workers, self._owner = [], np.zeros(0, np.int64)
+            self._local.close()

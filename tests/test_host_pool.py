@@ -1,0 +1,95 @@
+"""Host environments spread over worker processes: the same bits as in this process, errors named."""
+import numpy as np
+import pytest
+
+from envs import host_pool
+from envs.host import LUNAR_NOMINAL, _apply_lunar, make_lunar_lander
+from envs.host_pool import EnvPool, set_host_workers
+
+
+@pytest.fixture(autouse=True)
+def _default_setting(monkeypatch):
+    monkeypatch.setattr(host_pool, "_setting", "auto")
+
+
+def _drive(pool: EnvPool, n: int = 5, steps: int = 40) -> list[np.ndarray]:
+    """Every array that `n` LunarLanders of differing engines hand back over `steps` steps, with resets
+    forced by time-ups every 15 steps besides the landings and crashes of random actions."""
+    rng = np.random.default_rng(0)
+    params = {k: (v * rng.uniform(0.8, 1.2, n)).astype(np.float32) for k, v in LUNAR_NOMINAL.items()}
+    handles, obs = pool.open(np.full(n, -1), np.arange(n), params)
+    seen = [handles, obs]
+    for t in range(steps):
+        actions = rng.uniform(-1, 1, (n, 2)).astype(np.float32)
+        seen += pool.step(handles, actions, np.full(n, t % 15 == 14), rng.integers(0, 1000, n), params)
+    return seen
+
+
+def test_workers_step_each_environment_to_the_same_bits_as_this_process():
+    local = EnvPool(make_lunar_lander, _apply_lunar)
+    expected = _drive(local)
+    assert local.workers == 0 and len(local) == 5
+    set_host_workers(2)
+    spread = EnvPool(make_lunar_lander, _apply_lunar)
+    try:
+        got = _drive(spread)
+        assert spread.workers == 2
+        assert any(r.any() for r in got[4::5]) or any(r.any() for r in got[5::5])  # some episode ended
+        for a, b in zip(got, expected, strict=True):
+            assert a.dtype == b.dtype
+            np.testing.assert_array_equal(a, b)
+        # a second batch of new environments gets the next handles, in the same workers
+        handles, _ = spread.open(np.full(3, -1), np.arange(3), {k: np.full(3, v) for k, v in LUNAR_NOMINAL.items()})
+        assert handles.tolist() == [5, 6, 7] and spread.workers == 2
+    finally:
+        processes = [p for _, p in spread._workers]
+        spread.close()
+    assert not any(p.is_alive() for p in processes)
+
+
+class _Crashing:
+    """An environment whose step fails, as a broken gymnasium install or a bad action could."""
+
+    def reset(self, seed):
+        return np.zeros(2), {}
+
+    def step(self, action):
+        raise FloatingPointError("the physics blew up")
+
+    def close(self):
+        pass
+
+
+def _crashing():
+    return _Crashing()
+
+
+def _nothing(env, params):
+    pass
+
+
+def test_a_workers_failure_is_raised_here_with_its_traceback_and_an_unpicklable_task_is_refused():
+    set_host_workers(1)
+    pool = EnvPool(_crashing, _nothing)
+    try:
+        pool.open(np.full(2, -1), np.arange(2), {})
+        with pytest.raises(RuntimeError, match=r"(?s)host environment worker 0 failed:.*the physics blew up"):
+            pool.step(np.arange(2), np.zeros((2, 1)), np.zeros(2, bool), np.arange(2), {})
+    finally:
+        pool.close()
+    with pytest.raises(ValueError, match="host_workers: 1 worker processes need the task's make and apply"):
+        EnvPool(lambda: _Crashing(), _nothing).open(np.full(2, -1), np.arange(2), {})
+
+
+@pytest.mark.parametrize("bad", [-1, "4", 1.5, True, None])
+def test_the_setting_is_auto_or_a_count(bad):
+    with pytest.raises(ValueError, match="host_workers: got .*; allowed: auto or an integer >= 0"):
+        set_host_workers(bad)
+
+
+def test_auto_takes_workers_only_for_large_batches_on_machines_with_cores_to_spare(monkeypatch):
+    monkeypatch.setattr(host_pool.os, "cpu_count", lambda: 16)
+    assert [host_pool.worker_count("auto", n) for n in (5, 15, 16, 40, 500)] == [0, 0, 4, 10, 15]
+    monkeypatch.setattr(host_pool.os, "cpu_count", lambda: 2)
+    assert host_pool.worker_count("auto", 500) == 0
+    assert host_pool.worker_count(3, 1) == 3 and host_pool.worker_count(0, 500) == 0
