@@ -28,6 +28,7 @@ import numpy as np
 AUTO_FROM = 16  # environments in one call from which "auto" starts workers
 AUTO_PER_WORKER = 4  # and about this many environments per worker, at most one worker per spare core
 MAX_AUTO_WORKERS = 16
+MAX_WORKERS = 256  # a count above it is a typo, not a machine
 _setting: int | str = "auto"
 
 
@@ -35,8 +36,9 @@ def set_host_workers(workers: int | str) -> None:
     """Where the host environments made from now on live: 0 in this process, N > 0 spread over N worker
     processes, "auto" as the module says. Environments made before stay where they are."""
     global _setting
-    if workers != "auto" and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 0):
-        raise ValueError(f"host_workers: got {workers!r}; allowed: auto or an integer >= 0")
+    if workers != "auto" and (isinstance(workers, bool) or not isinstance(workers, int)
+                              or not 0 <= workers <= MAX_WORKERS):
+        raise ValueError(f"host_workers: got {workers!r}; allowed: auto or an integer in [0, {MAX_WORKERS}]")
     _setting = workers
 
 

@@ -133,21 +133,25 @@ def positive_int(text: str) -> int:
 
 
 def workers(text: str) -> int | str:
-    """auto, or an integer >= 0."""
+    """auto, or a count of worker processes (envs.host_pool)."""
     if text == "auto":
         return text
+    from envs.host_pool import MAX_WORKERS  # the run imports envs anyway; "auto", the default, does not
+
     try:
-        return non_negative_int(text)
-    except argparse.ArgumentTypeError:
-        raise argparse.ArgumentTypeError(f"expected auto or an integer in [0, 2**31), got {text!r}") from None
+        value = int(text)
+    except ValueError:
+        value = None
+    if value is None or not 0 <= value <= MAX_WORKERS:
+        raise argparse.ArgumentTypeError(f"expected auto or an integer in [0, {MAX_WORKERS}], got {text!r}")
+    return value
 
 
 def workers_list(text: str) -> list[int | str]:
     try:
         return [workers(t) for t in text.split(",")]
     except argparse.ArgumentTypeError:
-        raise argparse.ArgumentTypeError(f"expected auto or integers in [0, 2**31) separated by commas, "
-                                         f"got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"expected auto or worker counts separated by commas, got {text!r}") from None
 
 
 def positive_ints(text: str) -> list[int]:

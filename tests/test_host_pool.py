@@ -81,9 +81,9 @@ def test_a_workers_failure_is_raised_here_with_its_traceback_and_an_unpicklable_
         EnvPool(lambda: _Crashing(), _nothing).open(np.full(2, -1), np.arange(2), {})
 
 
-@pytest.mark.parametrize("bad", [-1, "4", 1.5, True, None])
+@pytest.mark.parametrize("bad", [-1, 257, "4", 1.5, True, None])
 def test_the_setting_is_auto_or_a_count(bad):
-    with pytest.raises(ValueError, match="host_workers: got .*; allowed: auto or an integer >= 0"):
+    with pytest.raises(ValueError, match=r"host_workers: got .*; allowed: auto or an integer in \[0, 256\]"):
         set_host_workers(bad)
 
 
