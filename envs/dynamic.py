@@ -145,6 +145,7 @@ class DynamicEnv:
     def step(
         self, key: jax.Array, state: EpisodeState, action: jax.Array, centre: Params, auto_reset: bool = True,
         reset_axis: str | None = None, pending: tuple[jax.Array, jax.Array] | None = None,
+        active: jax.Array | None = None,
     ) -> tuple[EpisodeState, StepResult]:
         """Step, then auto-reset (with freshly drawn physics) when the episode terminated or hit its
         time limit. Truncation is reported apart from termination so that learners bootstrap on it.
@@ -159,11 +160,14 @@ class DynamicEnv:
         to 1,000 steps). The values are the same either way.
 
         `pending`: (the ticket of `submit(state, action)`, a value computed after it): the physics' result
-        is collected once that value is there (the same values as without)."""
+        is collected once that value is there (the same values as without).
+
+        `active` (host tasks, with `auto_reset=False`: an evaluation's episodes): False leaves the host
+        environment as it is (an episode that has ended), the state unchanged and the result zeros."""
         t = state.t + 1
         time_up = t >= self.task.max_episode_steps
         if self.task.host:
-            return self._host_step(key, state, action, centre, t, time_up)
+            return self._host_step(key, state, action, centre, t, time_up, None if auto_reset else active)
         collect = () if pending is None else (pending,)  # only tasks with `submit` take it
         physics, reward, terminated = self.task.step(state.physics, action, state.params, *collect)
         next_obs = self.noisy(jax.random.fold_in(key, _STEP_NOISE), self.task.observe(physics, state.params), centre)
@@ -184,11 +188,11 @@ class DynamicEnv:
         any_done = jax.lax.psum(done.astype(jnp.int32), reset_axis) > 0
         return jax.lax.cond(any_done, with_reset, lambda c: c, cont), result
 
-    def _host_step(self, key, state, action, centre, t, time_up):
+    def _host_step(self, key, state, action, centre, t, time_up, active):
         kp, kr = jax.random.split(key)
         next_params = self.episode_params(kp, centre)  # used by the host only if the episode ends
         reward, next_obs, terminated, truncated, reset_obs = self.task.host_step(
-            state.physics, action, time_up, kr, next_params
+            state.physics, action, time_up, kr, next_params, active
         )
         done = terminated | truncated
         next_obs = self.noisy(jax.random.fold_in(key, _STEP_NOISE), next_obs, centre)
@@ -199,4 +203,6 @@ class DynamicEnv:
             jnp.where(done, 0, t),
             jnp.where(done, reset_obs, next_obs),
         )
+        if active is not None:
+            new_state = jax.tree.map(lambda n, o: jnp.where(active, n, o), new_state, state)
         return new_state, StepResult(reward, next_obs, terminated, truncated)

@@ -84,12 +84,31 @@ class HostTask(Task):
         shapes = (jax.ShapeDtypeStruct((), jnp.int32), jax.ShapeDtypeStruct((self.obs_dim,), jnp.float32))
         return batched_io_callback(self.pool.open, shapes, h, _seed(key), dict(params))
 
-    def host_step(self, handle, action, time_up, key, next_params):
+    def host_step(self, handle, action, time_up, key, next_params, active=None):
+        """`active` (or None: all): False leaves that environment as it is, and its results zeros."""
         obs = jax.ShapeDtypeStruct((self.obs_dim,), jnp.float32)
         flag = jax.ShapeDtypeStruct((), jnp.bool_)
         shapes = (jax.ShapeDtypeStruct((), jnp.float32), obs, flag, flag, obs)
-        return batched_io_callback(self.pool.step, shapes, handle, action, time_up, _seed(key),
-                                   dict(next_params))
+        args = (handle, action, time_up, _seed(key), dict(next_params))
+        if active is None:
+            return batched_io_callback(self.pool.step, shapes, *args)
+        return batched_io_callback(_active_only(self.pool.step, self.obs_dim), shapes, *args, active)
+
+
+def _active_only(step: Callable, obs_dim: int) -> Callable:
+    """`step` of the active environments of a batch alone, zeros in the places of the others."""
+
+    def call(handles, actions, time_up, seeds, next_params, active):
+        n, idx = len(handles), np.flatnonzero(active)
+        out = (np.zeros(n, np.float32), np.zeros((n, obs_dim), np.float32), np.zeros(n, np.bool_),
+               np.zeros(n, np.bool_), np.zeros((n, obs_dim), np.float32))
+        if len(idx):
+            pick = lambda a: {k: np.asarray(v)[idx] for k, v in a.items()} if isinstance(a, Mapping) else np.asarray(a)[idx]
+            for o, r in zip(out, step(*map(pick, (handles, actions, time_up, seeds, next_params)))):
+                o[idx] = r
+        return out
+
+    return call
 
 
 def _unused(*_):

@@ -11,17 +11,18 @@ from fdrl_jax.td3 import init_agent, make_td3
 
 
 def _reference_return(td3, env, variables, centre, key):
-    """One episode stepped from Python until termination or the time limit, summing the rewards."""
+    """One episode stepped from Python until termination or the time limit: (the sum of its rewards, its
+    steps)."""
     k_reset, k_steps = jax.random.split(key)
     state = env.reset(k_reset, centre)
     total = 0.0
-    for k_step in jax.random.split(k_steps, env.max_episode_steps):
+    for t, k_step in enumerate(jax.random.split(k_steps, env.max_episode_steps), start=1):
         action, _ = td3.actor.apply(variables, state.obs)
         state, res = env.step(k_step, state, action, centre, auto_reset=False)
         total += float(res.reward)
         if bool(res.terminated | res.truncated):
             break
-    return total
+    return total, t
 
 
 @pytest.mark.parametrize("episodes", [1, 3])
@@ -32,6 +33,25 @@ def test_evaluation_is_the_mean_of_reference_episodes_cut_at_termination(episode
     centre = env.sample_centre(jax.random.key(2))
     key = jax.random.key(3)
     got = jax.jit(lambda k: evaluate(td3, env, variables, centre, k, episodes))(key)
-    refs = [_reference_return(td3, env, variables, centre, k) for k in jax.random.split(key, episodes)]
-    assert all(r < env.max_episode_steps for r in refs)  # an untrained actor falls: the cut is exercised
+    refs, lengths = zip(*(_reference_return(td3, env, variables, centre, k) for k in jax.random.split(key, episodes)))
+    assert max(lengths) < env.max_episode_steps  # an untrained actor falls: the cut is exercised
     np.testing.assert_allclose(float(got), np.mean(refs), rtol=1e-6)
+
+
+def test_a_host_tasks_evaluation_steps_each_environment_only_until_its_episode_ends(monkeypatch):
+    # three clients' LunarLanders under vmap: the host steps only the landers still flying
+    task = envs.TASKS["lunarlander"]
+    env = DynamicEnv(task)
+    td3 = make_td3(Config(task="lunarlander"), env.obs_dim, env.act_dim, env.max_action)
+    variables = init_agent(td3, jax.random.key(0), jax.random.key(1)).actor.variables
+    centres = jax.vmap(env.sample_centre)(jax.random.split(jax.random.key(2), 3))
+    keys = jax.random.split(jax.random.key(3), 3)
+    stepped, step = [], task.pool.step
+    monkeypatch.setattr(task.pool, "step", lambda handles, *args: stepped.append(len(handles)) or step(handles, *args))
+    got = jax.jit(jax.vmap(lambda c, k: evaluate(td3, env, variables, c, k, 1)))(centres, keys)
+    in_eval, stepped[:] = list(stepped), []
+    refs, lengths = zip(*(_reference_return(td3, env, variables, jax.tree.map(lambda x: x[i], centres),
+                                            jax.random.split(keys[i], 1)[0]) for i in range(3)))
+    assert len(set(lengths)) > 1 and max(lengths) < env.max_episode_steps
+    np.testing.assert_allclose(np.asarray(got), refs, rtol=1e-5)  # float32 sums of a hundred steps, and float64
+    assert sum(in_eval) == sum(lengths)  # not 3 x 1000 environment steps

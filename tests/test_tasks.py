@@ -163,19 +163,16 @@ def test_short_run_of_each_classic_and_box2d_task(tmp_path, task, monkeypatch):
     short_episodes(monkeypatch, task)
     pool = getattr(envs.TASKS[task], "pool", None)
     opened = len(pool) if pool is not None else 0
-    assert main(_tiny_argv(tmp_path, task, "--method", "QAvg", "--env.obs-noise", "0.5")) == 0
+    # LunarLander's environments in two worker processes (the same bits as in this one: test_host_pool.py)
+    workers = ["--host-workers", "2"] if task == "lunarlander" else []
+    assert main(_tiny_argv(tmp_path, task, "--method", "QAvg", "--env.obs-noise", "0.5", *workers)) == 0
     if pool is not None:  # one training and one evaluation environment per client, reused every round
-        assert len(pool) - opened == 4
+        assert len(pool) - opened == 4 and pool.workers == (2 if workers else 0)
+        assert envs.host_pool._setting == "auto"  # the command's own setting, not left to what follows
     summary = json.loads((tmp_path / "r" / "summary.json").read_text())
     assert summary["task"] == task and np.isfinite(summary["final_return_mean"])
     rows = [json.loads(line) for line in (tmp_path / "r" / "metrics.jsonl").read_text().splitlines()]
     assert [r["round"] for r in rows] == [0, 1] and all(np.isfinite(r["critic_loss"]) for r in rows)
-    if task == "lunarlander":  # its environments in two worker processes: the same run, to the last bit
-        argv = _tiny_argv(tmp_path, task, "--method", "QAvg", "--env.obs-noise", "0.5", "--host-workers", "2")
-        assert main([*argv, "--name", "w"]) == 0 and pool.workers == 2
-        assert envs.host_pool._setting == "auto"  # the command's own setting, not left to what follows
-        spread = [json.loads(line) for line in (tmp_path / "w" / "metrics.jsonl").read_text().splitlines()]
-        assert spread == rows
 
 
 def test_missing_box2d_is_a_clear_error(tmp_path, capsys, monkeypatch):
