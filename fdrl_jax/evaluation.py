@@ -22,7 +22,7 @@ def evaluate(td3: TD3, env: DynamicEnv, actor_variables: dict, centre, key: jax.
             state, ret, alive = carry
             action, _ = td3.actor.apply(actor_variables, state.obs)
             # a host task's environment is stepped no further once its episode has ended: stepping it to the
-            # time limit was most of a Box2D run's host steps
+            # time limit would be most of a Box2D run's host steps
             new_state, res = env.step(k_step, state, action, centre, auto_reset=False, active=alive)
             ret = ret + jnp.where(alive, res.reward, 0.0)
             alive = alive & ~(res.terminated | res.truncated)
