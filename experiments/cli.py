@@ -8,6 +8,7 @@ what is allowed; nothing is written before the whole configuration has been vali
 from __future__ import annotations
 
 import argparse
+import functools
 import signal
 import sys
 from pathlib import Path
@@ -128,6 +129,7 @@ def _add_report(sub) -> None:
     report.add_argument("--no-plots", action="store_true")
 
 
+@functools.cache
 def _version() -> str:
     """fdrl_jax's version and those of the packages its numbers depend on (read from the installed
     metadata: nothing is imported)."""

@@ -76,7 +76,7 @@ def test_force_and_resume_together_are_refused_before_anything_is_written(tmp_pa
     assert not (tmp_path / "out").exists()
 
 
-@pytest.mark.parametrize("n_cells", [1, 2])
+@pytest.mark.parametrize("n_cells", [1, pytest.param(2, marks=pytest.mark.slow)])  # 2: two cells, one program
 def test_resumed_run_equals_the_uninterrupted_one_exactly(tmp_path, monkeypatch, n_cells):
     config = small_config(**TINY)
     group = [Cell(name, config.replace(seed=i)) for i, name in enumerate("ab"[:n_cells])]  # one program

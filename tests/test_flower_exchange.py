@@ -119,6 +119,7 @@ def _without_wall(rows):
     return [{k: v for k, v in row.items() if k != "wall_s"} for row in rows]
 
 
+@pytest.mark.slow  # a second deployment of Ours+QAvg; the one above is the fast tier's
 def test_a_run_continued_from_the_servers_saved_state_equals_the_uninterrupted_one(tmp_path):
     """The server dies in round 2, after its clients answered it: the continued run resends round 2 from
     server.npz, clients that kept their state restore it, and every row and the global model are those of

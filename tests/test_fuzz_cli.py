@@ -8,7 +8,6 @@ benchmarking stubbed out, so that the whole set takes seconds.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 from collections import Counter
 from pathlib import Path
@@ -142,9 +141,11 @@ def invocations() -> list[tuple[str, list[str], dict[str, str]]]:
     return cases
 
 
-def _hashes(root: Path) -> dict[str, str]:
-    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest() if p.is_file() else "dir"
-            for p in sorted(root.rglob("*"))}
+def _hashes(root: Path) -> dict[str, tuple | str]:
+    """Every file's size, modification time and inode: a write, even of the same bytes, or a replacement
+    changes them (and reading every file's bytes after each of the ~2,000 invocations took seconds)."""
+    return {str(p.relative_to(root)): (s.st_size, s.st_mtime_ns, s.st_ino) if p.is_file() else "dir"
+            for p in sorted(root.rglob("*")) for s in [p.stat()]}
 
 
 def _invoke(argv: list[str]) -> int | str:

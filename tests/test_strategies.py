@@ -143,13 +143,14 @@ def test_afedpg_orders_by_compute_time_and_calibrates_eta_to_the_median_norm():
     assert int(server2["k"]) == 3
 
 
-# The methods with client hooks of their own, with both modules (Ours+X), in the fast tier: each method's
-# aggregation and hooks (checked by hand above), ST's pruning of what it shares and AM inside the client, in
-# one round; Ours+QAvg's and Ours+SCCD's rounds are test_round.py's st_runs and test_sccd.py's sccd_round.
-# Ours+FRL (QAvg's path with a sample-weighted mean, checked above), plain X (the same path without the two
-# wrappers) and the ablations ST+X and AM+X in the slow tier: each variant is a program of its own, 10-30 s
-# of compiling on 2 cores.
-FAST = {"Ours+AFedPG", "Ours+FedKL"}
+# Each method with both modules (Ours+X): its aggregation and hooks (checked by hand above), ST's pruning of
+# what it shares and AM inside the client, in one round. The fast tier runs Ours+AFedPG's (the asynchronous
+# server); Ours+QAvg's, Ours+SCCD's and Ours+FRD's rounds are test_round.py's st_runs, test_sccd.py's
+# sccd_round and the shared auxiliary model's test below. Ours+FedKL (its penalty checked by hand above),
+# Ours+FRL (QAvg's path with a sample-weighted mean), plain X (the same path without the two wrappers) and
+# the ablations ST+X and AM+X in the slow tier: each variant is a program of its own, 10-30 s of compiling
+# on 2 cores.
+FAST = {"Ours+AFedPG"}
 VARIANTS = [prefix + base if prefix + base in FAST else pytest.param(prefix + base, marks=pytest.mark.slow)
             for base in ("QAvg", "FRL", "AFedPG", "SCCD", "FRD", "FedKL") for prefix in ("", "ST+", "AM+", "Ours+")]
 
