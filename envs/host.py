@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs.base import Task, TaskUnavailable
-from envs.host_pool import EnvPool
+from envs.host_pool import EnvPool, take
 
 NEEDS_BOX2D = "needs Box2D: pip install -e '.[box2d]' in the fdrl_jax checkout (or: pip install box2d pygame)"
 
@@ -103,8 +103,7 @@ def _active_only(step: Callable, obs_dim: int) -> Callable:
         out = (np.zeros(n, np.float32), np.zeros((n, obs_dim), np.float32), np.zeros(n, np.bool_),
                np.zeros(n, np.bool_), np.zeros((n, obs_dim), np.float32))
         if len(idx):
-            pick = lambda a: {k: np.asarray(v)[idx] for k, v in a.items()} if isinstance(a, Mapping) else np.asarray(a)[idx]
-            for o, r in zip(out, step(*map(pick, (handles, actions, time_up, seeds, next_params)))):
+            for o, r in zip(out, step(*(take(a, idx) for a in (handles, actions, time_up, seeds, next_params)))):
                 o[idx] = r
         return out
 

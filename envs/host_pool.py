@@ -106,6 +106,13 @@ class Envs:
         self.envs.clear()
 
 
+def take(arg, idx: np.ndarray):
+    """Rows `idx` of a batched argument: an array, or a dict of arrays (the episode's parameters)."""
+    if isinstance(arg, Mapping):
+        return {k: np.asarray(v)[idx] for k, v in arg.items()}
+    return np.asarray(arg)[idx]
+
+
 def _serve(conn, make, apply) -> None:
     """A worker's loop: (operation, arguments) in, its results (or the error's traceback) out. Ctrl-C and
     SIGTERM reach the whole process group: the run's process finishes its chunk on them, so its workers
@@ -201,7 +208,6 @@ class EnvPool:
         owner = self._owner[handles]
         if np.all(owner < 0):
             return getattr(self._local, op)(handles, *args)
-        take = lambda a, idx: {k: np.asarray(v)[idx] for k, v in a.items()} if isinstance(a, Mapping) else np.asarray(a)[idx]
         parts = {w: np.flatnonzero(owner == w) for w in np.unique(owner)}
         for w, idx in parts.items():
             if w >= 0:
