@@ -16,9 +16,11 @@ from __future__ import annotations
 import atexit
 import contextlib
 import multiprocessing
+import multiprocessing.util  # its exit handler first, so that the pools' (registered later) run before it
 import os
 import pickle
 import signal
+import sys
 import threading
 import traceback
 from typing import Any, Callable, Mapping
@@ -113,6 +115,26 @@ def take(arg, idx: np.ndarray):
     return np.asarray(arg)[idx]
 
 
+def _module(fn) -> str | None:
+    return getattr(getattr(fn, "func", fn), "__module__", None)  # a functools.partial's function's
+
+
+@contextlib.contextmanager
+def _main_unseen():
+    """A forkserver child first imports the parent's main script, as a spawned one does: a script without
+    an `if __name__ == "__main__":` guard would run again in every worker. A worker needs nothing of it
+    (the task's functions are refused where they live there), so it is hidden while the workers start."""
+    main = sys.modules["__main__"]
+    saved = {k: main.__dict__[k] for k in ("__spec__", "__file__") if k in main.__dict__}
+    main.__spec__ = None
+    main.__dict__.pop("__file__", None)
+    try:
+        yield
+    finally:
+        main.__dict__.pop("__spec__", None)
+        main.__dict__.update(saved)
+
+
 def _serve(conn, make, apply) -> None:
     """A worker's loop: (operation, arguments) in, its results (or the error's traceback) out. Ctrl-C and
     SIGTERM reach the whole process group: the run's process finishes its chunk on them, so its workers
@@ -184,23 +206,27 @@ class EnvPool:
         return new.astype(np.int64) % count
 
     def _start(self, count: int) -> list:
+        if "__main__" in {_module(self._make), _module(self._apply)}:
+            raise ValueError(f"host_workers: {count} worker processes need the task's make and apply functions "
+                             "in a module that they can import, not in the main script; use 0")
         try:
             pickle.dumps((self._make, self._apply))
         except Exception as e:
             raise ValueError(f"host_workers: {count} worker processes need the task's make and apply functions "
                              f"to pickle (module-level functions); they do not ({e}); use 0") from e
         ctx = multiprocessing.get_context("forkserver")  # a fork of this multi-threaded process could deadlock
-        ctx.set_forkserver_preload([self._make.__module__])  # each worker a fork of one that imported it
+        ctx.set_forkserver_preload([_module(self._make)])  # each worker a fork of one that imported it
         if not self._workers:  # before multiprocessing's own exit handler, which would wait on them
             atexit.register(self.close)
         workers = []
-        for _ in range(count):
-            parent, child = ctx.Pipe()
-            process = ctx.Process(target=_serve, args=(child, self._make, self._apply), daemon=True,
-                                  name="fdrl-host-env")
-            process.start()
-            child.close()
-            workers.append((parent, process))
+        with _main_unseen():
+            for _ in range(count):
+                parent, child = ctx.Pipe()
+                process = ctx.Process(target=_serve, args=(child, self._make, self._apply), daemon=True,
+                                      name="fdrl-host-env")
+                process.start()
+                child.close()
+                workers.append((parent, process))
         return workers
 
     def _spread(self, op: str, handles: np.ndarray, *args) -> tuple:

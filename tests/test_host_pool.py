@@ -1,4 +1,8 @@
 """Host environments spread over worker processes: the same bits as in this process, errors named."""
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -79,6 +83,31 @@ def test_a_workers_failure_is_raised_here_with_its_traceback_and_an_unpicklable_
         pool.close()
     with pytest.raises(ValueError, match="host_workers: 1 worker processes need the task's make and apply"):
         EnvPool(lambda: _Crashing(), _nothing).open(np.full(2, -1), np.arange(2), {})
+    in_main = lambda env, params: None
+    in_main.__module__ = "__main__"  # as a function of a script run as `python script.py` is
+    with pytest.raises(ValueError, match="in a module that they can import, not in the main script; use 0"):
+        EnvPool(_crashing, in_main).open(np.full(2, -1), np.arange(2), {})
+
+
+SCRIPT = """
+import numpy as np
+from envs.host import LUNAR_NOMINAL, _apply_lunar, make_lunar_lander
+from envs.host_pool import EnvPool, set_host_workers
+set_host_workers(2)
+pool = EnvPool(make_lunar_lander, _apply_lunar)
+handles, _ = pool.open(np.full(4, -1), np.arange(4), {k: np.full(4, v) for k, v in LUNAR_NOMINAL.items()})
+print("opened", handles.tolist(), pool.workers)
+"""
+
+
+def test_a_script_without_a_main_guard_starts_workers_once_and_exits(tmp_path):
+    # a worker does not run the script again (spawn's habit), and the unclosed pool does not hold the exit
+    script = tmp_path / "script.py"
+    script.write_text(SCRIPT)
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120,
+                          cwd=Path(__file__).parents[1])
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.splitlines() == ["opened [0, 1, 2, 3] 2"]
 
 
 @pytest.mark.parametrize("bad", [-1, 257, "4", 1.5, True, None])
