@@ -10,15 +10,21 @@ from fdrl_jax.evaluation import evaluate
 from fdrl_jax.td3 import init_agent, make_td3
 
 
-def _reference_return(td3, env, variables, centre, key):
+def _stepper(td3, env, variables):
+    """One step of the actor in `env`, compiled alone: the reference's loop is Python's."""
+    return jax.jit(lambda k, state, centre: env.step(k, state, td3.actor.apply(variables, state.obs)[0], centre,
+                                                     auto_reset=False))
+
+
+def _reference_return(td3, env, variables, centre, key, step=None):
     """One episode stepped from Python until termination or the time limit: (the sum of its rewards, its
     steps)."""
+    step = step or _stepper(td3, env, variables)
     k_reset, k_steps = jax.random.split(key)
     state = env.reset(k_reset, centre)
     total = 0.0
     for t, k_step in enumerate(jax.random.split(k_steps, env.max_episode_steps), start=1):
-        action, _ = td3.actor.apply(variables, state.obs)
-        state, res = env.step(k_step, state, action, centre, auto_reset=False)
+        state, res = step(k_step, state, centre)
         total += float(res.reward)
         if bool(res.terminated | res.truncated):
             break
@@ -50,8 +56,9 @@ def test_a_host_tasks_evaluation_steps_each_environment_only_until_its_episode_e
     monkeypatch.setattr(task.pool, "step", lambda handles, *args: stepped.append(len(handles)) or step(handles, *args))
     got = jax.jit(jax.vmap(lambda c, k: evaluate(td3, env, variables, c, k, 1)))(centres, keys)
     in_eval, stepped[:] = list(stepped), []
+    act_step = _stepper(td3, env, variables)
     refs, lengths = zip(*(_reference_return(td3, env, variables, jax.tree.map(lambda x: x[i], centres),
-                                            jax.random.split(keys[i], 1)[0]) for i in range(3)))
+                                            jax.random.split(keys[i], 1)[0], act_step) for i in range(3)))
     assert len(set(lengths)) > 1 and max(lengths) < env.max_episode_steps
     np.testing.assert_allclose(np.asarray(got), refs, rtol=1e-5)  # float32 sums of a hundred steps, and float64
     assert sum(in_eval) == sum(lengths)  # not 3 x 1000 environment steps
