@@ -72,6 +72,7 @@ def _distributed(coordinator: str | None, num_processes: int | None, process_id:
     jax.distributed.initialize(coordinator, num_processes, process_id, initialization_timeout=timeout_s)
 
 
+@functools.cache  # built once a process: parsing reads it and changes nothing in it
 def _parser() -> OneLineParser:
     parser = OneLineParser(prog="fdrl", description="Federated deep RL with self-regulating training.")
     parser.add_argument("--version", action="version", version=_version())
