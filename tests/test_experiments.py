@@ -447,7 +447,13 @@ def test_a_group_too_large_for_the_device_runs_as_programs_that_fit(tmp_path, mo
     monkeypatch.setattr(planning, "memory_budget", lambda devices: None)
     for c in cells[:2]:  # split, the same numbers as alone (TINY's program; batched = alone: the grid test)
         run_group([c], tmp_path / "alone", progress=False)
-        assert _rows(out / c.name) == _rows(tmp_path / "alone" / c.name)
+        split, alone = _rows(out / c.name), _rows(tmp_path / "alone" / c.name)
+        # Q's diagnostics only to float32 rounding: under the tests' CPU code generator (conftest.py) the
+        # critics' last matmul, batched over 8 runs, rounds a value an ulp from what it gives over 4; the
+        # mean and the maximum of Q keep that ulp, and every other number (the training's too) is the same bits
+        for k in ("q", "q_abs_max"):
+            np.testing.assert_allclose([r.pop(k) for r in split], [r.pop(k) for r in alone], rtol=1e-6, err_msg=k)
+        assert split == alone
 
     # a cell that cannot fit alone: one line naming it and what to change, exit 2, nothing written
     monkeypatch.setattr(planning, "memory_budget", lambda devices: per_cell // 2)
