@@ -4,9 +4,9 @@
 # PART:
 #   gym     Tables 2 to 5 on CartPole and Pendulum: 10 seeds a cell, the paper's schedule (500 rounds), one
 #           process per table
-#   box2d   Table 2 on LunarLander and BipedalWalkerHardcore, 10 seeds: stepped on the host by gymnasium, so
-#           no checkpoints; a cell that does not finish within LIMIT starts over at the next call; each of
-#           the two processes steps its 50 environments in HOST_WORKERS worker processes (default 7)
+#   box2d   Table 2 on LunarLander and BipedalWalkerHardcore, 10 seeds, one process per task: stepped on
+#           the host by gymnasium, each process's environments in HOST_WORKERS worker processes (default
+#           7); a resume replays each environment's episode from its checkpoint (envs/host.py)
 #   mujoco  Table 1 on halfcheetah and hopper, psi 0, 1 and 3 (one program per method and task), 5 seeds,
 #           20 rounds x 10,000 steps (--scale 0.2) on MuJoCo C; one process per method family (QAvg, FRL,
 #           AFedPG, each with its Ours+X)
@@ -57,15 +57,11 @@ mujoco() {  # mujoco TASK...: Table 1's cells of these tasks, one process per me
   wait
 }
 
-box2d() {  # box2d TASK: its first unfinished Table 2 cell, from its start (a host task keeps no checkpoint)
-  local cell
-  for cell in $(${PYTHON:-python3} -c "from experiments.presets import table_cells
-print(' '.join(c.name for c in table_cells(2) if c.config.task == '$1'))"); do
-    [[ -f $root/t2/$cell/summary.json || ( -n $only_method && $cell != *-sccd ) ]] && continue
-    table 2 "$cell" "$limit" --only "$cell" --seeds "$gym_seeds" --scale "$gym_scale" --force \
-      --host-workers "${HOST_WORKERS:-7}"
-    return
-  done
+box2d() {  # box2d TASK: Table 2's cells of TASK, resumed where an earlier call stopped
+  local only=$1
+  [[ -n $only_method ]] && only="t2-$1-*sccd"
+  table 2 "t2-$1" "$limit" --only "$only" --seeds "$gym_seeds" --scale "$gym_scale" --resume \
+    --checkpoint-every "$((ckpt * 2))" --host-workers "${HOST_WORKERS:-7}"
 }
 
 case $part in

@@ -11,7 +11,8 @@ appended as m extra features ("append"). The noise keys are folded out of the st
 and reset streams are the same with and without noise: psi = 0 is the clean environment exactly.
 
 Host tasks (`envs.host.HostTask`: gymnasium on the host) keep their state on the host; the physics state
-is a handle and the auto-reset happens on the host inside the same callback as the step.
+is a handle (with what replays its episode: `envs.host.HostEnv`) and the auto-reset happens on the host
+inside the same callback as the step.
 """
 from __future__ import annotations
 
@@ -135,6 +136,15 @@ class DynamicEnv:
         obs = self.noisy(jax.random.fold_in(key, _RESET_NOISE), obs, centre)
         return EpisodeState(physics, params, jnp.zeros((), jnp.int32), obs)
 
+    def reattach(self, tree):
+        """`tree` (a restored round state, say) with each host task's episode made again in this process
+        (`HostTask.reattach`); the tree itself where the task is not a host task."""
+        if not self.task.host:
+            return tree
+        is_episode = lambda x: isinstance(x, EpisodeState)
+        again = lambda x: x.replace(physics=self.task.reattach(x.physics, x.params, x.t)) if is_episode(x) else x
+        return jax.tree.map(again, tree, is_leaf=is_episode)
+
     def submit(self, state: EpisodeState, action: jax.Array) -> jax.Array | None:
         """Where the task's physics run on the host beside the program (`Task.submit`): starts those of
         `step(key, state, action, ...)` now and returns the ticket for that step's `pending`; else None."""
@@ -191,14 +201,14 @@ class DynamicEnv:
     def _host_step(self, key, state, action, centre, t, time_up, active):
         kp, kr = jax.random.split(key)
         next_params = self.episode_params(kp, centre)  # used by the host only if the episode ends
-        reward, next_obs, terminated, truncated, reset_obs = self.task.host_step(
-            state.physics, action, time_up, kr, next_params, active
+        physics, reward, next_obs, terminated, truncated, reset_obs = self.task.host_step(
+            state.physics, state.t, action, time_up, kr, next_params, active
         )
         done = terminated | truncated
         next_obs = self.noisy(jax.random.fold_in(key, _STEP_NOISE), next_obs, centre)
         reset_obs = self.noisy(jax.random.fold_in(key, _RESET_NOISE), reset_obs, centre)
         new_state = EpisodeState(
-            state.physics,
+            physics,
             jax.tree.map(lambda n, o: jnp.where(done, n, o), next_params, state.params),
             jnp.where(done, 0, t),
             jnp.where(done, reset_obs, next_obs),

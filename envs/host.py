@@ -11,6 +11,12 @@ environment with its own handle, action and parameters: in turn, or spread over 
 Per-client physical parameters are applied on the host at every episode reset: the parameters of the
 new episode are drawn in JAX (`DynamicEnv`) and passed with every step, the host uses them only when the
 episode ends.
+
+A checkpoint cannot hold a gymnasium environment, but an episode is a function of its seed, its physics
+and its actions: the program keeps those beside the handle (`HostEnv`), and a resumed run makes each
+environment again and replays its episode to where it was (`HostTask.reattach`), checking that it gives
+the observation recorded. That needs every episode to start from a reset that leaves nothing of the
+episodes before it, which gymnasium's BipedalWalker does not do by itself (`make_bipedal_hardcore`).
 """
 from __future__ import annotations
 
@@ -22,6 +28,8 @@ from typing import Any, Callable, Mapping
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from flax import struct
 
 from envs.base import Task, TaskUnavailable
 from envs.host_pool import EnvPool, take
@@ -71,6 +79,22 @@ def _seed(key: jax.Array) -> jax.Array:
     return jax.random.randint(key, (), 0, np.iinfo(np.int32).max, dtype=jnp.int32)
 
 
+@struct.dataclass
+class HostEnv:
+    """A host environment as the program holds it: its handle, and what makes its episode again in a fresh
+    environment: the seed the episode was reset with, its actions so far (the first `EpisodeState.t` rows
+    of `actions`) and the environment's own observation now (before any noise), which a replay must give."""
+
+    handle: jax.Array  # int32
+    seed: jax.Array  # int32
+    actions: jax.Array  # (max_episode_steps, act_dim)
+    raw_obs: jax.Array  # (obs_dim,)
+
+
+class ReplayMismatch(RuntimeError):
+    """A host environment made again did not come back to where the checkpoint left it."""
+
+
 @dataclass(frozen=True, eq=False)
 class HostTask(Task):
     """A `Task` whose state lives on the host. `reset/observe/step` are unused; `open` and `host_step`
@@ -79,20 +103,57 @@ class HostTask(Task):
     pool: EnvPool | None = None
     host: bool = True
 
-    def open(self, key, params, handle=None):
-        h = jnp.asarray(-1 if handle is None else handle, jnp.int32)
+    def open(self, key, params, like: HostEnv | None = None) -> tuple[HostEnv, jax.Array]:
+        """A new episode: in the environment of `like`, or in a new one."""
+        h = jnp.asarray(-1 if like is None else like.handle, jnp.int32)
+        seed = _seed(key)
         shapes = (jax.ShapeDtypeStruct((), jnp.int32), jax.ShapeDtypeStruct((self.obs_dim,), jnp.float32))
-        return batched_io_callback(self.pool.open, shapes, h, _seed(key), dict(params))
+        handle, obs = batched_io_callback(self.pool.open, shapes, h, seed, dict(params))
+        return HostEnv(handle, seed, jnp.zeros((self.max_episode_steps, self.act_dim), jnp.float32), obs), obs
 
-    def host_step(self, handle, action, time_up, key, next_params, active=None):
-        """`active` (or None: all): False leaves that environment as it is, and its results zeros."""
+    def host_step(self, env: HostEnv, t, action, time_up, key, next_params, active=None):
+        """Step `t` of the episode (0 the first), and the reset where it ends. `active` (or None: all):
+        False leaves that environment as it is, and its results zeros. Returns (the environment after,
+        reward, next_obs, terminated, truncated, the next episode's first observation or next_obs)."""
         obs = jax.ShapeDtypeStruct((self.obs_dim,), jnp.float32)
         flag = jax.ShapeDtypeStruct((), jnp.bool_)
         shapes = (jax.ShapeDtypeStruct((), jnp.float32), obs, flag, flag, obs)
-        args = (handle, action, time_up, _seed(key), dict(next_params))
+        seed = _seed(key)
+        args = (env.handle, action, time_up, seed, dict(next_params))
         if active is None:
-            return batched_io_callback(self.pool.step, shapes, *args)
-        return batched_io_callback(_active_only(self.pool.step, self.obs_dim), shapes, *args, active)
+            out = batched_io_callback(self.pool.step, shapes, *args)
+        else:
+            out = batched_io_callback(_active_only(self.pool.step, self.obs_dim), shapes, *args, active)
+        _, next_obs, terminated, truncated, reset_obs = out
+        done = terminated | truncated
+        after = HostEnv(env.handle, jnp.where(done, seed, env.seed),
+                        env.actions.at[t].set(action.astype(env.actions.dtype), mode="drop"),
+                        jnp.where(done, reset_obs, next_obs))
+        return (after, *out)
+
+    def reattach(self, env: HostEnv, params, t) -> HostEnv:
+        """`env` (host arrays, any leading axes) in environments made now in this process's pool: each
+        reset with its episode's seed and physics and stepped through its recorded actions. Raises
+        `ReplayMismatch` where one does not give the recorded observation, or its episode ends early."""
+        lead = np.shape(env.handle)
+        flat = lambda a: np.asarray(a).reshape((-1, *np.shape(a)[len(lead):]))
+        seeds, actions, raw, steps = flat(env.seed), flat(env.actions), flat(env.raw_obs), flat(t)
+        params = {k: flat(v) for k, v in params.items()}
+        handles, obs = self.pool.open(np.full(len(seeds), -1, np.int32), seeds, params)
+        for k in range(int(steps.max(initial=0))):
+            idx = np.flatnonzero(steps > k)
+            _, obs[idx], terminated, truncated, _ = self.pool.step(
+                handles[idx], actions[idx, k], np.zeros(len(idx), np.bool_), seeds[idx], take(params, idx))
+            if np.any(terminated | truncated):
+                raise ReplayMismatch(f"{self.name}: an episode replayed from its seed and actions ended at step "
+                                     f"{k + 1}, before the {int(steps[idx][np.argmax(terminated | truncated)])} "
+                                     "steps recorded")
+        wrong = np.flatnonzero(np.any(obs != raw, axis=-1))
+        if len(wrong):
+            raise ReplayMismatch(f"{self.name}: {len(wrong)} of {len(obs)} environments replayed from their "
+                                 "seeds and actions do not give the observations recorded (the environment "
+                                 "keeps state across its resets or is not deterministic)")
+        return env.replace(handle=jnp.asarray(handles.reshape(lead)))
 
 
 def _active_only(step: Callable, obs_dim: int) -> Callable:
@@ -186,9 +247,17 @@ def make_bipedal_hardcore():
         raise TaskUnavailable("bipedalwalkerhardcore", NEEDS_BOX2D) from e
 
     class ObstacleMixWalker(bipedal_walker.BipedalWalker):
-        """BipedalWalkerHardcore with per-client obstacle weights (stump, stairs, pit)."""
+        """BipedalWalkerHardcore with per-client obstacle weights (stump, stairs, pit), each episode in a
+        Box2D world of its own: gymnasium's walker rebuilds its bodies in the world it made first, whose
+        contacts and broad phase keep what earlier episodes left, so an episode would depend on those
+        before it (LunarLander makes a new world at every reset)."""
 
         weights = np.ones(3)
+
+        def reset(self, *, seed=None, options=None):
+            self._destroy()
+            self.world = bipedal_walker.Box2D.b2World()
+            return super().reset(seed=seed, options=options)
 
         def _generate_terrain(self, hardcore):
             rng = self.np_random

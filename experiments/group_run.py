@@ -54,8 +54,7 @@ def run_planned_group(group: list[Cell], out_root: str | Path, *, force: bool, r
     """`run_group` once its controls are checked. `plan`/`compiled`: the group's plan and a future of its
     `timed_compile`, when made ahead (run_cells)."""
     if plan is None:
-        parts = plan_to_fit(group, out_root, console, force=force, resume=resume,
-                            checkpoint_every=checkpoint_every, devices=devices)
+        parts = plan_to_fit(group, out_root, console, force=force, resume=resume, devices=devices)
         if len(parts) > 1:  # too large for the device together: each part on its own
             kw = dict(force=force, resume=resume, checkpoint_every=checkpoint_every, progress=progress,
                       tensorboard=tensorboard, console=console, on_chunk=on_chunk, devices=devices)
@@ -188,9 +187,7 @@ def _run_chunks(s: _Session, checkpoint_every: int, progress: bool, on_chunk: Ca
                 s.console.print(f"round {done:4d}/{config.rounds}  return {ret:9.2f}  {speed}")
             _checkpoint(s, done, interrupted, checkpoint_every)
             if interrupted:
-                raise Interrupted(f"interrupted after round {done}; checkpoint saved, continue with --resume"
-                                  if s.checkpoints else f"interrupted after round {done}; the rounds so far are "
-                                  f"in metrics.jsonl ({config.task} runs on the host: no checkpoint)",
+                raise Interrupted(f"interrupted after round {done}; checkpoint saved, continue with --resume",
                                   signal.SIGTERM if signal.SIGTERM in requested else signal.SIGINT)
 
 
@@ -239,7 +236,7 @@ def _record(s: _Session, metrics: dict, chunk_start: int, n: int) -> None:
 def _checkpoint(s: _Session, done: int, interrupted: bool, checkpoint_every: int) -> None:
     """Save every cell's state after round `done` when due: every `checkpoint_every` rounds, at the end,
     and on a stop request (Ctrl-C always saves, where the task's state can be saved)."""
-    if interrupted and not s.checkpoints and not s.plan.program.env.task.host:
+    if interrupted and not s.checkpoints:
         s.checkpoints = s.open_checkpoints()
     if s.checkpoints and (interrupted or done - s.last_saved >= checkpoint_every or done == s.config.rounds):
         for j, ck in enumerate(s.checkpoints):

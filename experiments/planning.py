@@ -136,7 +136,7 @@ def _check_unfinished(todo: list[tuple[Cell, RunFolder]], resume: bool, console:
 
 
 def plan_group(group: list[Cell], out_root: str | Path, *, force: bool = False, resume: bool = False,
-               checkpoint_every: int = 0, console: Console | None = None, devices: int | None = None) -> Plan | None:
+               console: Console | None = None, devices: int | None = None) -> Plan | None:
     """Check the group's folders and build its program; None when every cell is finished (and not forced).
     `devices`: shard the clients over that many devices (default: all, when there are several)."""
     console = console or Console()
@@ -159,9 +159,6 @@ def plan_group(group: list[Cell], out_root: str | Path, *, force: bool = False, 
     if len({c.config.env.obs_noise for c, _ in todo}) > 1 or resumed_leaf:
         env = dataclasses.replace(env, noise_leaf=True)
     host = env.task.host
-    if host and (checkpoint_every or resume):
-        raise RunError(f"checkpoints: {config.task} is stepped on the host (gymnasium), whose environment state "
-                       "cannot be saved; run it without --checkpoint-every/--resume")
     if host and (devices or 1) > 1:
         raise RunError(f"devices: {config.task} is stepped on the host (gymnasium) and cannot be sharded; "
                        "run it with --devices 1")

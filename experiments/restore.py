@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 from rich.console import Console
 
+from envs.host import ReplayMismatch
 from experiments.cells import RunError
 from experiments.checkpoint import Checkpoints
 from experiments.planning import Plan
@@ -40,6 +41,10 @@ def initial_state(plan: Plan, checkpoints: list[Checkpoints], resume: bool, cons
             raise RunError(f"--resume: the checkpoints of {names} share no round")
         seeds = [c.config.seeds for c, _ in plan.todo]
         start, state = _restore_newest_readable(plan, checkpoints, seeds, sorted(common, reverse=True), names, console)
+        try:  # a host task's environments made again, each episode replayed to where it was
+            state = plan.program.env.reattach(state)
+        except ReplayMismatch as err:
+            raise RunError(f"--resume: {names} cannot continue exactly: {err}; --force starts over") from None
         console.print(f"resuming {names} at round {start + 1}")
         return start, state
     return 0, plan.program.init(*plan.program.init_args)

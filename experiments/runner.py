@@ -36,8 +36,7 @@ def run_cells(cells: list[Cell], out_root: str | Path, compile_workers: int | No
     planned = []
     for group in group_cells(cells):
         try:
-            planned += plan_to_fit(group, out_root, console, force=force, resume=resume, devices=devices,
-                                   checkpoint_every=checkpoint_every)
+            planned += plan_to_fit(group, out_root, console, force=force, resume=resume, devices=devices)
         except RunError as err:
             console.print(f"[red]error:[/] {err}")
             errors.append(err)

@@ -9,9 +9,11 @@ import pytest
 
 import envs
 from envs import DynamicEnv, make_task
-from envs.host import _ObstacleMix, _seed, make_bipedal_hardcore, make_lunar_lander
+from envs.host import ReplayMismatch, _ObstacleMix, _seed, make_bipedal_hardcore, make_lunar_lander
 from envs.pendulum import PENDULUM
-from experiments.cli import main
+from experiments.cells import Cell, Interrupted
+from experiments.cli import main, run_config
+from experiments.runner import run_group
 from tests.helpers import short_episodes
 
 
@@ -113,7 +115,7 @@ def test_host_task_steps_inside_jit_with_each_clients_parameters(name):
         return first, state, next_obs
 
     first, state, next_obs = go(reset_keys, centres, actions)
-    handles = np.asarray(state.physics)
+    handles = np.asarray(state.physics.handle)
     assert len(set(handles.tolist())) == clients  # one host environment per client
     for c in range(clients):
         params = {k: v[c] for k, v in first.params.items()}
@@ -128,6 +130,74 @@ def test_host_task_steps_inside_jit_with_each_clients_parameters(name):
     if task.nominal:
         power = np.asarray(first.params["main_engine_power"])
         assert np.ptp(power) > 0.5  # heterogeneous clients
+
+
+def _advance(env: DynamicEnv, state, centres, key, actions):
+    """Clients (vmapped) step on from `state`, auto-resetting; returns (state, every step's result)."""
+    clients = actions.shape[1]
+
+    def body(state, xs):
+        k, a = xs
+        return jax.vmap(env.step)(jax.random.split(k, clients), state, a, centres)
+
+    return jax.lax.scan(body, state, (jax.random.split(key, len(actions)), actions))
+
+
+advance = jax.jit(_advance, static_argnums=0)
+
+
+@pytest.mark.parametrize("name", ["lunarlander", "bipedalwalkerhardcore"])
+def test_a_host_environment_made_again_from_its_episode_goes_on_as_the_original(name, monkeypatch):
+    """What a resumed run does with a checkpoint's host environments: each made again, reset with its
+    episode's seed and physics and stepped through its recorded actions, then stepped on beside the
+    original, the same bits. Episodes of 15 steps: the 40 steps hold two resets, and the third episode
+    is replayed from its 10 steps (or from fewer, where a lander or walker fell)."""
+    short_episodes(monkeypatch, name, 15)
+    env, clients = DynamicEnv(envs.TASKS[name], spread=0.5, fluctuation=0.1, obs_noise=0.1), 3
+    k_centre, k_reset, k_first, k_then, k_act = jax.random.split(jax.random.key(3), 5)
+    centres = jax.vmap(env.sample_centre)(jax.random.split(k_centre, clients))
+    actions = jax.random.uniform(k_act, (60, clients, env.act_dim), minval=-1.0, maxval=1.0)
+    state = jax.jit(jax.vmap(env.reset))(jax.random.split(k_reset, clients), centres)
+    state, _ = advance(env, state, centres, k_first, actions[:40])
+    assert int(np.asarray(state.t).max()) > 0
+    again = env.reattach(jax.device_get(state))
+    assert set(np.asarray(again.physics.handle)).isdisjoint(np.asarray(state.physics.handle))
+    ours, theirs = advance(env, state, centres, k_then, actions[40:]), advance(env, again, centres, k_then, actions[40:])
+    for a, b in zip(jax.tree.leaves(ours[1]) + [ours[0].obs], jax.tree.leaves(theirs[1]) + [theirs[0].obs]):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # an episode that does not come back to its recorded observation is refused, named
+    off = state.replace(physics=state.physics.replace(actions=state.physics.actions.at[1, 0].add(0.5)))
+    with pytest.raises(ReplayMismatch, match=f"^{name}: 1 of 3 environments replayed from their seeds and actions"):
+        env.reattach(jax.device_get(off))
+
+
+def _walk(walker, seed: int, steps: int) -> np.ndarray:
+    """The observations of one episode under seeded random actions, to its end or `steps`."""
+    rng, (obs, _) = np.random.default_rng(seed), walker.reset(seed=seed)
+    seen = [obs]
+    for _ in range(steps):
+        obs, _, terminated, _, _ = walker.step(rng.uniform(-1, 1, 4))
+        seen.append(obs)
+        if terminated:
+            break
+    return np.stack(seen)
+
+
+def test_each_walker_episode_is_the_one_a_fresh_walker_would_walk():
+    """After 700 steps and 11 resets, gymnasium's walker walks seed 5's episode otherwise than a fresh one
+    (its Box2D world keeps what the earlier episodes left); ours walks it as a fresh walker does, so that a
+    resumed run can make its episode again."""
+    def used(walker):
+        rng, _ = np.random.default_rng(0), walker.reset(seed=0)
+        for k in range(700):
+            _, _, terminated, _, _ = walker.step(rng.uniform(-1, 1, 4))
+            if terminated or k % 100 == 0:
+                walker.reset(seed=k)
+        return walker
+
+    gymnasiums = lambda: gym.make("BipedalWalker-v3", hardcore=True).unwrapped
+    assert not np.array_equal(_walk(used(gymnasiums()), 5, 300), _walk(gymnasiums(), 5, 300))
+    np.testing.assert_array_equal(_walk(used(make_bipedal_hardcore()), 5, 300), _walk(make_bipedal_hardcore(), 5, 300))
 
 
 def test_obstacle_mix_weights_the_next_obstacle_and_nominal_is_gymnasiums():
@@ -155,10 +225,11 @@ def _tiny_argv(tmp_path, task, *extra):
             "--no-progress", "--out", str(tmp_path), "--name", "r", *extra]
 
 
-@pytest.mark.parametrize("task", ["cartpole", "lunarlander", "bipedalwalkerhardcore"])  # pendulum: test_cli
+# pendulum: test_cli; bipedalwalkerhardcore: the resume test below
+@pytest.mark.parametrize("task", ["cartpole", "lunarlander"])
 def test_short_run_of_each_classic_and_box2d_task(tmp_path, task, monkeypatch):
     # the plain baseline: the modules are exercised elsewhere, here the task inside the round is what counts
-    horizon = {"cartpole": 500, "lunarlander": 1000, "bipedalwalkerhardcore": 2000}[task]  # gymnasium's
+    horizon = {"cartpole": 500, "lunarlander": 1000}[task]  # gymnasium's
     assert envs.TASKS[task].max_episode_steps == horizon
     short_episodes(monkeypatch, task)
     pool = getattr(envs.TASKS[task], "pool", None)
@@ -173,6 +244,33 @@ def test_short_run_of_each_classic_and_box2d_task(tmp_path, task, monkeypatch):
     assert summary["task"] == task and np.isfinite(summary["final_return_mean"])
     rows = [json.loads(line) for line in (tmp_path / "r" / "metrics.jsonl").read_text().splitlines()]
     assert [r["round"] for r in rows] == [0, 1] and all(np.isfinite(r["critic_loss"]) for r in rows)
+
+
+@pytest.mark.parametrize("task", ["bipedalwalkerhardcore", pytest.param("lunarlander", marks=pytest.mark.slow)])
+def test_a_box2d_run_cut_and_resumed_writes_the_uninterrupted_runs_metrics(tmp_path, task, monkeypatch):
+    """The checkpoint holds each host environment's episode (seed, physics, actions): the resumed run
+    makes its environments again, in this process where the uninterrupted run's lived in two workers."""
+    assert envs.TASKS[task].max_episode_steps == {"lunarlander": 1000, "bipedalwalkerhardcore": 2000}[task]
+    short_episodes(monkeypatch, task)
+    argv = ["--task", task, "--method", "QAvg", "--clients", "2", "--rounds", "3", "--chunk-rounds", "1",
+            "--local-steps", "30", "--td3.hidden", "16", "--td3.batch-size", "8", "--td3.warmup-steps", "4",
+            "--env.obs-noise", "0.5"]
+    pool = envs.TASKS[task].pool
+    opened = len(pool)
+    assert main(["run", *argv, "--no-progress", "--out", str(tmp_path), "--name", "full", "--host-workers", "2"]) == 0
+    assert len(pool) - opened == 4 and pool.workers == 2  # a training and an evaluation environment per client
+    assert np.isfinite(json.loads((tmp_path / "full" / "summary.json").read_text())["final_return_mean"])
+    group = [Cell("cut", run_config(argv))]
+
+    def interrupt(done):
+        if done == 1:
+            raise KeyboardInterrupt
+
+    with pytest.raises(Interrupted, match="checkpoint saved, continue with --resume"):
+        run_group(group, tmp_path, progress=False, on_chunk=interrupt)
+    run_group(group, tmp_path, progress=False, resume=True)
+    rows = lambda run: (tmp_path / run / "metrics.jsonl").read_text()
+    assert rows("cut") == rows("full") and len(rows("full").splitlines()) == 3
 
 
 def test_missing_box2d_is_a_clear_error(tmp_path, capsys, monkeypatch):
@@ -231,4 +329,4 @@ def test_host_task_makes_one_host_call_per_env_step_for_every_run_and_client(mon
     state = rollout(jax.random.split(jax.random.key(1), (runs, clients)),
                     jax.random.split(jax.random.key(2), (steps, runs, clients)), np.zeros((steps, runs, clients, 1)))
     assert calls == [("open", runs * clients)] + [("step", runs * clients)] * steps
-    assert len(set(np.asarray(state.physics).ravel().tolist())) == runs * clients  # one environment per client
+    assert len(set(np.asarray(state.physics.handle).ravel().tolist())) == runs * clients  # one environment per client
