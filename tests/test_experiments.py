@@ -6,6 +6,7 @@ import envs
 import numpy as np
 import pytest
 
+from envs.host import ReplayMismatch
 from experiments import device_memory, group_run, planning, runner
 from experiments.cli import main
 from experiments.grid import load_grid
@@ -94,6 +95,17 @@ def test_resumed_run_equals_the_uninterrupted_one_exactly(tmp_path, monkeypatch,
         assert not (tmp_path / "cut" / cell.name / "summary.json").exists()
     with pytest.raises(RunError, match="holds an unfinished run; pass --resume"):
         run_group(group, tmp_path / "cut", progress=False)
+
+    if n_cells == 1:  # a host task's environment that its replay cannot make again: refused, nothing changed
+        def cannot(self, tree):
+            raise ReplayMismatch("pendulum: 1 of 2 environments replayed ... do not give the observations recorded")
+
+        before = _tree_bytes(tmp_path / "cut")
+        with monkeypatch.context() as m:
+            m.setattr(envs.DynamicEnv, "reattach", cannot)
+            with pytest.raises(RunError, match=r"^--resume: a cannot continue exactly: pendulum: 1 of 2 .*; --force"):
+                run_group(group, tmp_path / "cut", progress=False, resume=True)
+        assert _tree_bytes(tmp_path / "cut") == before
 
     # the state is restored straight from the checkpoints: building a fresh one first held it twice
     def no_init(*args, **kw):
