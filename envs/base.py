@@ -49,8 +49,8 @@ class Task:
     # (ones), and step(state, action, params, (ticket, after)) returns that step's result once `after`, a
     # value the program computes between the two, is there; what it computes there runs beside the physics
     submit: Callable[[PhysicsState, jax.Array, Params], jax.Array] | None = None
-    # the whole environment is gymnasium's, stepped on the host (envs/host.py): its state cannot be saved
-    # in a checkpoint, and it runs on one device
+    # the whole environment is gymnasium's, stepped on the host (envs/host.py): a checkpoint holds what
+    # replays its episodes, not the environment, and it runs on one device
     host: bool = False
 
 

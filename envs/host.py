@@ -28,7 +28,6 @@ from typing import Any, Callable, Mapping
 import jax
 import jax.numpy as jnp
 import numpy as np
-
 from flax import struct
 
 from envs.base import Task, TaskUnavailable
@@ -142,8 +141,9 @@ class HostTask(Task):
         handles, obs = self.pool.open(np.full(len(seeds), -1, np.int32), seeds, params)
         for k in range(int(steps.max(initial=0))):
             idx = np.flatnonzero(steps > k)
-            _, obs[idx], terminated, truncated, _ = self.pool.step(
+            _, stepped, terminated, truncated, _ = self.pool.step(
                 handles[idx], actions[idx, k], np.zeros(len(idx), np.bool_), seeds[idx], take(params, idx))
+            obs[idx] = stepped
             if np.any(terminated | truncated):
                 raise ReplayMismatch(f"{self.name}: an episode replayed from its seed and actions ended at step "
                                      f"{k + 1}, before the {int(steps[idx][np.argmax(terminated | truncated)])} "

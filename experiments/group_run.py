@@ -235,7 +235,7 @@ def _record(s: _Session, metrics: dict, chunk_start: int, n: int) -> None:
 
 def _checkpoint(s: _Session, done: int, interrupted: bool, checkpoint_every: int) -> None:
     """Save every cell's state after round `done` when due: every `checkpoint_every` rounds, at the end,
-    and on a stop request (Ctrl-C always saves, where the task's state can be saved)."""
+    and on a stop request (Ctrl-C always saves)."""
     if interrupted and not s.checkpoints:
         s.checkpoints = s.open_checkpoints()
     if s.checkpoints and (interrupted or done - s.last_saved >= checkpoint_every or done == s.config.rounds):
