@@ -62,7 +62,7 @@ class ClientFns(NamedTuple):
     # both also take `reset_axis=`: the name of a vmapped clients axis bound by the caller (DynamicEnv.step)
     step: Callable[[ClientState, jax.Array], tuple[ClientState, dict]]
     local_phase: Callable[[ClientState, jax.Array], tuple[ClientState, dict]]
-    # evaluate(actor variables, centre, key, eval_env) -> the return of `env.eval_episodes` episodes of
+    # evaluate(actor variables, centre, key, eval_env, stop_axis=None) -> the return of `env.eval_episodes` episodes of
     # `actor` on the client's own evaluation environment (`fdrl_jax.evaluation.evaluate`)
     evaluate: Callable[..., jax.Array]
 
@@ -147,8 +147,9 @@ def make_client_update(config: Config, env: DynamicEnv, strategy: Strategy) -> C
             changed = {}
         return client, {**_reduce_steps(per_step, names), **changed}
 
-    def evaluate_actor(actor: dict, centre: Any, key: jax.Array, like: EpisodeState) -> jax.Array:
-        return evaluate(td3, env, actor, centre, key, config.env.eval_episodes, like)
+    def evaluate_actor(actor: dict, centre: Any, key: jax.Array, like: EpisodeState,
+                       stop_axis: str | None = None) -> jax.Array:
+        return evaluate(td3, env, actor, centre, key, config.env.eval_episodes, like, stop_axis)
 
     return ClientFns(td3, _make_init(config, env, strategy, td3), step, local_phase, evaluate_actor)
 

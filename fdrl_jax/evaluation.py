@@ -7,32 +7,44 @@ import jax.numpy as jnp
 from envs.dynamic import DynamicEnv, EpisodeState
 from fdrl_jax.td3 import TD3
 
+_EPISODES = "eval_episodes"  # the axis of a client's evaluation episodes, when there are several
+
 
 def evaluate(td3: TD3, env: DynamicEnv, actor_variables: dict, centre, key: jax.Array, episodes: int,
-             like: EpisodeState | None = None) -> jax.Array:
+             like: EpisodeState | None = None, stop_axis: str | None = None) -> jax.Array:
     """Mean undiscounted return of `episodes` full episodes (until termination or the time limit), each
     with physics freshly drawn around the client's centre. `like`: the client's evaluation environment
-    (host tasks reuse its host environment instead of opening one per episode)."""
+    (host tasks reuse its host environment instead of opening one per episode).
+
+    `stop_axis`: the name of the vmapped axis of clients evaluated together, when the caller binds one
+    and no other vmap is outside it. Their episodes then stop stepping once every one of them has ended,
+    instead of at the time limit; the returns are the same."""
+    axes = stop_axis if episodes == 1 else (stop_axis, _EPISODES)  # all that the loop's predicate spans
 
     def episode(k):
         k_reset, k_steps = jax.random.split(k)
         state = env.reset(k_reset, centre, like)
+        step_keys = jax.random.split(k_steps, env.max_episode_steps)
 
-        def body(carry, k_step):
-            state, ret, alive = carry
+        def body(carry):
+            t, state, ret, alive = carry
             action, _ = td3.actor.apply(actor_variables, state.obs)
             # a host task's environment is stepped no further once its episode has ended: stepping it to the
             # time limit would be most of a Box2D run's host steps
-            new_state, res = env.step(k_step, state, action, centre, auto_reset=False, active=alive)
+            new_state, res = env.step(step_keys[t], state, action, centre, auto_reset=False, active=alive)
             ret = ret + jnp.where(alive, res.reward, 0.0)
-            alive = alive & ~(res.terminated | res.truncated)
-            return (new_state, ret, alive), None
+            return t + 1, new_state, ret, alive & ~(res.terminated | res.truncated)
 
-        init = (state, jnp.zeros(()), jnp.ones((), bool))
-        (_, ret, _), _ = jax.lax.scan(body, init, jax.random.split(k_steps, env.max_episode_steps))
+        init = (jnp.zeros((), jnp.int32), state, jnp.zeros(()), jnp.ones((), bool))
+        if stop_axis is None:
+            return jax.lax.fori_loop(0, env.max_episode_steps, lambda _, c: body(c), init)[2]
+        # psum over the axis is unbatched, so the loop's predicate is too: a batched one would run every
+        # client to the last one's end anyway (a select per step), and host callbacks refuse it
+        go_on = lambda c: (jax.lax.psum(c[3].astype(jnp.int32), axes) > 0) & (c[0] < env.max_episode_steps)
+        _, _, ret, _ = jax.lax.while_loop(go_on, body, init)
         return ret
 
     keys = jax.random.split(key, episodes)
     if episodes == 1:  # the default: a size-1 vmap would batch the whole episode (MJX's loops too) once more
         return episode(keys[0])
-    return jnp.mean(jax.vmap(episode)(keys))
+    return jnp.mean(jax.vmap(episode, axis_name=_EPISODES)(keys))

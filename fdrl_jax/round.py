@@ -116,7 +116,9 @@ def _make_federation(config: Config, env: DynamicEnv, strategy: Strategy) -> _Fe
         per_run = (lambda f: f) if lead == 1 else jax.vmap
         local = _flat_local_phase(client, lead) if shared_reset else _vmap_flat(client.local_phase, (0, None), lead)
 
-        evaluate = _vmap_flat(client.evaluate, (0, 0, 0, 0), lead)
+        # the flat vmap's clients end their evaluation together, once the last episode has ended
+        stop_axis = CLIENTS if shared_reset else None
+        evaluate = _vmap_flat(functools.partial(client.evaluate, stop_axis=stop_axis), (0, 0, 0, 0), lead)
 
         def round_fn(state: FedState, round_index: jax.Array) -> tuple[FedState, dict]:
             t0 = round_index * n_local

@@ -44,17 +44,22 @@ def test_evaluation_is_the_mean_of_reference_episodes_cut_at_termination(episode
     np.testing.assert_allclose(float(got), np.mean(refs), rtol=1e-6)
 
 
-def test_a_host_tasks_evaluation_steps_each_environment_only_until_its_episode_ends(monkeypatch):
-    # three clients' LunarLanders under vmap: the host steps only the landers still flying
+@pytest.mark.parametrize("stop_axis", [None, "clients"])
+def test_a_host_tasks_evaluation_steps_each_environment_only_until_its_episode_ends(monkeypatch, stop_axis):
+    # three clients' LunarLanders under vmap: the host steps only the landers still flying, and with the
+    # clients' axis named the loop ends with the last one's episode instead of at the time limit
     task = envs.TASKS["lunarlander"]
     env = DynamicEnv(task)
     td3 = make_td3(Config(task="lunarlander"), env.obs_dim, env.act_dim, env.max_action)
     variables = init_agent(td3, jax.random.key(0), jax.random.key(1)).actor.variables
     centres = jax.vmap(env.sample_centre)(jax.random.split(jax.random.key(2), 3))
     keys = jax.random.split(jax.random.key(3), 3)
-    stepped, step = [], task.pool.step
+    stepped, calls, step, active_only = [], [], task.pool.step, envs.host._active_only
     monkeypatch.setattr(task.pool, "step", lambda handles, *args: stepped.append(len(handles)) or step(handles, *args))
-    got = jax.jit(jax.vmap(lambda c, k: evaluate(td3, env, variables, c, k, 1)))(centres, keys)
+    monkeypatch.setattr(envs.host, "_active_only",
+                        lambda *a: (lambda f: lambda *args: calls.append(1) or f(*args))(active_only(*a)))
+    got = jax.jit(jax.vmap(lambda c, k: evaluate(td3, env, variables, c, k, 1, stop_axis=stop_axis),
+                           axis_name="clients"))(centres, keys)
     in_eval, stepped[:] = list(stepped), []
     act_step = _stepper(td3, env, variables)
     refs, lengths = zip(*(_reference_return(td3, env, variables, jax.tree.map(lambda x: x[i], centres),
@@ -62,3 +67,16 @@ def test_a_host_tasks_evaluation_steps_each_environment_only_until_its_episode_e
     assert len(set(lengths)) > 1 and max(lengths) < env.max_episode_steps
     np.testing.assert_allclose(np.asarray(got), refs, rtol=1e-5)  # float32 sums of a hundred steps, and float64
     assert sum(in_eval) == sum(lengths)  # not 3 x 1000 environment steps
+    assert len(calls) == (env.max_episode_steps if stop_axis is None else max(lengths))
+
+
+@pytest.mark.parametrize("episodes", [1, 3])
+def test_ending_with_the_last_episode_gives_the_returns_of_stepping_to_the_time_limit(episodes):
+    env = DynamicEnv(envs.TASKS["cartpole"], obs_noise=0.1)
+    td3 = make_td3(Config(task="cartpole"), env.obs_dim, env.act_dim, env.max_action)
+    variables = init_agent(td3, jax.random.key(0), jax.random.key(1)).actor.variables
+    centres = jax.vmap(env.sample_centre)(jax.random.split(jax.random.key(2), 4))
+    keys = jax.random.split(jax.random.key(3), 4)
+    run = lambda stop_axis: jax.jit(jax.vmap(lambda c, k: evaluate(td3, env, variables, c, k, episodes,
+                                                                   stop_axis=stop_axis), axis_name="clients"))
+    np.testing.assert_array_equal(run("clients")(centres, keys), run(None)(centres, keys))
