@@ -110,15 +110,14 @@ def _make_federation(config: Config, env: DynamicEnv, strategy: Strategy) -> _Fe
 
     def make_round(lead: int, shared_reset: bool):
         """The round over `lead` leading axes: 1 = one run's clients, 2 = runs x clients. `shared_reset`:
-        the clients' env steps share one reset conditional. Not for `round`: under an outer vmap over runs
-        the conditional becomes a select (no saving), and with the clients sharded its predicate would be
-        an all-reduce on every env step."""
+        the clients' env steps share one reset conditional, and their evaluation ends with the last
+        episode's end. Not for `round`: under an outer vmap over runs the conditional becomes a select
+        (no saving, and a host call refuses a while loop's), and with the clients sharded its predicate
+        would be an all-reduce on every env step."""
         per_run = (lambda f: f) if lead == 1 else jax.vmap
         local = _flat_local_phase(client, lead) if shared_reset else _vmap_flat(client.local_phase, (0, None), lead)
-
-        # the flat vmap's clients end their evaluation together, once the last episode has ended
-        stop_axis = CLIENTS if shared_reset else None
-        evaluate = _vmap_flat(functools.partial(client.evaluate, stop_axis=stop_axis), (0, 0, 0, 0), lead)
+        evaluate = _vmap_flat(functools.partial(client.evaluate, stop_axis=CLIENTS if shared_reset else None),
+                              (0, 0, 0, 0), lead)
 
         def round_fn(state: FedState, round_index: jax.Array) -> tuple[FedState, dict]:
             t0 = round_index * n_local
