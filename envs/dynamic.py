@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from envs.base import Params, PhysicsState, Task
@@ -144,6 +145,23 @@ class DynamicEnv:
         is_episode = lambda x: isinstance(x, EpisodeState)
         again = lambda x: x.replace(physics=self.task.reattach(x.physics, x.params, x.t)) if is_episode(x) else x
         return jax.tree.map(again, tree, is_leaf=is_episode)
+
+    def host_handles(self, tree) -> np.ndarray:
+        """The handles of the host environments in `tree` (a round state, say: this process's shards of
+        it), for `release`; none where the task is not a host task. A run's handles stay what its initial
+        state gave them: an environment is reset in place, never replaced."""
+        if not self.task.host:
+            return np.zeros(0, np.int64)
+        is_episode = lambda x: isinstance(x, EpisodeState)
+        handles = [x.physics.handle for x in jax.tree.leaves(tree, is_leaf=is_episode) if is_episode(x)]
+        local = lambda a: [s.data for s in a.addressable_shards] if isinstance(a, jax.Array) else [a]
+        parts = [np.asarray(p, np.int64).reshape(-1) for h in handles for p in local(h)]
+        return np.concatenate(parts) if parts else np.zeros(0, np.int64)
+
+    def release(self, handles: np.ndarray) -> None:
+        """Closes the host environments `handles` (`host_handles` of a finished run's state)."""
+        if self.task.host:
+            self.task.pool.release(handles)
 
     def submit(self, state: EpisodeState, action: jax.Array) -> jax.Array | None:
         """Where the task's physics run on the host beside the program (`Task.submit`): starts those of

@@ -102,10 +102,19 @@ class Envs:
             rows.append((np.float32(reward), next_obs, np.bool_(terminated), np.bool_(truncated), after))
         return tuple(np.stack(column) for column in zip(*rows))
 
+    def release(self, handles) -> tuple:
+        """Closes the environments `handles` (those still open)."""
+        for h in handles:
+            env = self.envs.pop(int(h), None)
+            if env is not None:
+                env.close()
+        return ()
+
+    def count(self) -> tuple:
+        return (np.array([len(self.envs)]),)
+
     def close(self) -> None:
-        for env in self.envs.values():
-            env.close()
-        self.envs.clear()
+        self.release(list(self.envs))
 
 
 def take(arg, idx: np.ndarray):
@@ -194,6 +203,21 @@ class EnvPool:
         with self._lock:
             return self._spread("step", np.asarray(handles).reshape(-1), actions, time_up, seeds, next_params)
 
+    def release(self, handles) -> None:
+        """Closes the environments `handles` where they live, a finished run's (`DynamicEnv.release`); a
+        handle is never given again, and one already released is passed over."""
+        with self._lock:
+            handles = np.unique(np.asarray(handles, np.int64).reshape(-1))
+            handles = handles[(handles >= 0) & (handles < len(self._owner))]
+            if len(handles):
+                self._spread("release", handles)
+
+    def open_count(self) -> int:
+        """The environments open, in this process and in the workers."""
+        with self._lock:
+            counts = [self._local.count()] + [self._call(w, "count") for w in range(len(self._workers))]
+        return int(sum(c[0][0] for c in counts))
+
     def _place(self, new: np.ndarray) -> np.ndarray:
         """The owners of the new handles `new`: the first `count` workers round robin (started where
         fewer are running), where the setting asks for `count` workers for a batch of this size; else
@@ -246,6 +270,10 @@ class EnvPool:
             for out, p in zip(results, part):
                 out[idx] = p
         return results
+
+    def _call(self, w: int, op: str, *args) -> tuple:
+        self._workers[w][0].send((op, args))
+        return self._receive(w)
 
     def _receive(self, w: int) -> tuple:
         conn, process = self._workers[w]

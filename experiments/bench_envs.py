@@ -29,10 +29,12 @@ def make_stepper(env: envs.DynamicEnv, batch: int, steps: int, shared_reset: boo
     axis = CLIENTS if shared_reset else None
     step = jax.vmap(functools.partial(env.step, reset_axis=axis), axis_name=axis)
 
-    def run(key):
+    def run(key, like=None):
+        """`like`: the batch's states from an earlier call, whose host environments are reset in place
+        (a run opens its environments once and resets them at every episode's end), not opened anew."""
         k_centre, k_reset, k_steps = jax.random.split(key, 3)
         centres = jax.vmap(env.sample_centre)(jax.random.split(k_centre, batch))
-        state = jax.vmap(env.reset)(jax.random.split(k_reset, batch), centres)
+        state = jax.vmap(env.reset)(jax.random.split(k_reset, batch), centres, like)
 
         def body(carry, k):
             state, total = carry
@@ -54,11 +56,16 @@ def bench_env(task: str, batch: int, steps: int, repeats: int = 5, env_config: E
     backend = envs.resolve_backend(task, env_config.backend, batch) if task in envs.MUJOCO_TASKS else "jax"
     env = envs.make_env(task, env_config, batch)
     run = jax.jit(make_stepper(env, batch, steps))
+    # a host task's environments are opened once, untimed, and every timed call resets them in place
+    like = jax.jit(make_stepper(env, batch, 1))(jax.random.key(0))[1] if env.task.host else None
     t0 = time.perf_counter()
-    compiled = run.lower(jax.random.key(0)).compile()
+    compiled = run.lower(jax.random.key(0), like).compile()
     compile_s = time.perf_counter() - t0
     keys = itertools.count(1)  # a fresh key per call: the warm-up's 1, then 2, 3, ...
-    median, spread = median_spread(timed_calls(lambda: compiled(jax.random.key(next(keys))), repeats))
+    try:
+        median, spread = median_spread(timed_calls(lambda: compiled(jax.random.key(next(keys)), like), repeats))
+    finally:
+        env.release(env.host_handles(like))
     return {
         "task": task, "backend": backend,
         "batch": batch,

@@ -150,6 +150,9 @@ def _start(plan: Plan, compiled: Any, group: list[Cell], opened: contextlib.Exit
 
     checkpoints = open_checkpoints() if keep_checkpoints else []
     start, state = initial_state(plan, checkpoints, resume, console)
+    # a host task's environments are closed when the run ends, however it ends: a process that runs one
+    # cell after another (`fdrl table`, a notebook) would otherwise keep every earlier run's open
+    opened.callback(plan.program.env.release, plan.program.env.host_handles(state))
     # run 0, client 0: sparsity and buffer size (gathered to every process when the clients are sharded)
     first = sharding.gather(lambda c: jax.tree.map(lambda x: x[0, 0], c), state.clients, plan.program.shardings)
     primary = jax.process_index() == 0  # multi-host: every process computes, process 0 alone writes files

@@ -302,6 +302,16 @@ def test_bench_envs_writes_one_row_per_task_and_batch(tmp_path):
         assert r["step_ms"] == pytest.approx(1e3 * r["median_s"] / r["steps"]) and r["compile_s"] > 0
 
 
+def test_bench_envs_opens_a_host_tasks_environments_once_and_closes_them():
+    from experiments.bench_envs import bench_env
+
+    pool = envs.TASKS["lunarlander"].pool
+    made, still_open = len(pool), pool.open_count()
+    row = bench_env("lunarlander", 3, 4, repeats=2)
+    assert len(pool) - made == 3 and pool.open_count() == still_open  # not 3 more for each of the 3 calls
+    assert row["env_steps_per_s"] == pytest.approx(3 * 4 / row["median_s"])
+
+
 def test_bench_reports_a_client_count_too_large_for_the_device_and_skips_larger_ones(tmp_path, capsys, monkeypatch):
     from experiments import bench
 

@@ -43,8 +43,14 @@ def test_workers_step_each_environment_to_the_same_bits_as_this_process():
             assert a.dtype == b.dtype
             np.testing.assert_array_equal(a, b)
         # a second batch of new environments gets the next handles, in the same workers
-        handles, _ = spread.open(np.full(3, -1), np.arange(3), {k: np.full(3, v) for k, v in LUNAR_NOMINAL.items()})
+        params = {k: np.full(3, v) for k, v in LUNAR_NOMINAL.items()}
+        handles, _ = spread.open(np.full(3, -1), np.arange(3), params)
         assert handles.tolist() == [5, 6, 7] and spread.workers == 2
+        # released environments are closed where they live, once: worker 1 holds 1, 3, 5, 7; worker 0 the rest
+        spread.release([1, 3, 6, 3, 42, -1])
+        assert spread.open_count() == 5 and spread._call(1, "count")[0].tolist() == [2]
+        with pytest.raises(RuntimeError, match="KeyError: 3"):
+            spread.step([3], np.zeros((1, 2), np.float32), [False], [0], params)
     finally:
         processes = [p for _, p in spread._workers]
         spread.close()

@@ -256,9 +256,10 @@ def test_a_box2d_run_cut_and_resumed_writes_the_uninterrupted_runs_metrics(tmp_p
             "--local-steps", "30", "--td3.hidden", "16", "--td3.batch-size", "8", "--td3.warmup-steps", "4",
             "--env.obs-noise", "0.5"]
     pool = envs.TASKS[task].pool
-    opened = len(pool)
+    made, still_open = len(pool), pool.open_count()
     assert main(["run", *argv, "--no-progress", "--out", str(tmp_path), "--name", "full", "--host-workers", "2"]) == 0
-    assert len(pool) - opened == 4 and pool.workers == 2  # a training and an evaluation environment per client
+    assert len(pool) - made == 4 and pool.workers == 2  # a training and an evaluation environment per client
+    assert pool.open_count() == still_open  # the run's own closed as it ended, in the workers too
     assert np.isfinite(json.loads((tmp_path / "full" / "summary.json").read_text())["final_return_mean"])
     group = [Cell("cut", run_config(argv))]
 
@@ -268,7 +269,9 @@ def test_a_box2d_run_cut_and_resumed_writes_the_uninterrupted_runs_metrics(tmp_p
 
     with pytest.raises(Interrupted, match="checkpoint saved, continue with --resume"):
         run_group(group, tmp_path, progress=False, on_chunk=interrupt)
+    assert pool.open_count() == still_open  # an interrupted run's too
     run_group(group, tmp_path, progress=False, resume=True)
+    assert pool.open_count() == still_open and len(pool) - made == 12  # the resume's made again, then closed
     rows = lambda run: (tmp_path / run / "metrics.jsonl").read_text()
     assert rows("cut") == rows("full") and len(rows("full").splitlines()) == 3
 
