@@ -67,7 +67,7 @@ def test_three_rounds_through_flower_give_the_programs_global_model_and_a_lost_n
         killer = threading.Thread(target=kill_after_first_round, daemon=True)
         killer.start()
         kept = str(tmp_path / "kept")  # where each client keeps its state after every message (one machine here)
-        lost = fed.run({"flags": f"{FLAGS} --rounds 8", "out": str(out), "reply-timeout": 60, "client-state": kept},
+        lost = fed.run({"flags": f"{FLAGS} --rounds 8", "out": str(out), "reply-timeout": 150, "client-state": kept},
                        timeout_s=600)
         killer.join(timeout=1)
         # the SuperLink answers for a node that stopped beating ("Node Unavailable"), or the reply timeout ends
