@@ -62,8 +62,8 @@ class ClientFns(NamedTuple):
     # both also take `reset_axis=`: the name of a vmapped clients axis bound by the caller (DynamicEnv.step)
     step: Callable[[ClientState, jax.Array], tuple[ClientState, dict]]
     local_phase: Callable[[ClientState, jax.Array], tuple[ClientState, dict]]
-    # evaluate(actor variables, centre, key, eval_env, stop_axis=None) -> the return of `env.eval_episodes` episodes of
-    # `actor` on the client's own evaluation environment (`fdrl_jax.evaluation.evaluate`)
+    # evaluate(actor variables, centre, key, eval_env, stop_axis=None) -> the return of `env.eval_episodes`
+    # episodes of `actor` on the client's own evaluation environment (`fdrl_jax.evaluation.evaluate`)
     evaluate: Callable[..., jax.Array]
 
 
