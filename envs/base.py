@@ -52,6 +52,8 @@ class Task:
     # the whole environment is gymnasium's, stepped on the host (envs/host.py): a checkpoint holds what
     # replays its episodes, not the environment, and it runs on one device
     host: bool = False
+    # an episode can end before the time limit (Pendulum's and halfcheetah's never do)
+    terminates: bool = True
 
 
 class TaskUnavailable(RuntimeError):

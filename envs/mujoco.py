@@ -116,6 +116,7 @@ def make_mujoco_task(name: str, backend: str = "mjx") -> Task:
         td3_defaults=MUJOCO_TD3,
         prepare=lambda: _engine(name, backend),
         costly_reset=True,
+        terminates=name != "halfcheetah",
         host_physics=backend == HOST_BACKEND,
         submit=functools.partial(host_submit, name) if backend == HOST_BACKEND else None,
     )

@@ -49,6 +49,7 @@ PENDULUM = Task(
     step=step,
     default_local_steps=100,
     default_rounds=60,
+    terminates=False,
     # SCCD's Pendulum settings use gamma 0.98 and a larger learning rate than TD3's 3e-4; with TD3's
     # defaults our 5-client run needs roughly twice the steps to reach the same return.
     td3_defaults={"gamma": 0.98, "actor_lr": 1e-3, "critic_lr": 1e-3},

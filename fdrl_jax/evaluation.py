@@ -10,6 +10,15 @@ from fdrl_jax.td3 import TD3
 _EPISODES = "eval_episodes"  # the axis of a client's evaluation episodes, when there are several
 
 
+def stops_early(env: DynamicEnv) -> bool:
+    """Whether an evaluation is better off ending with its last episode (`evaluate`'s `stop_axis`) than
+    scanning to the time limit: where episodes can end early and a step is a host call or an MJX solve.
+    A JAX task's step costs less than reading the loop's predicate on the host, which a GPU does once
+    per step of a loop whose trip count is not known (a scan's is)."""
+    task = env.task
+    return task.terminates and (task.host or task.host_physics or task.costly_reset)
+
+
 def evaluate(td3: TD3, env: DynamicEnv, actor_variables: dict, centre, key: jax.Array, episodes: int,
              like: EpisodeState | None = None, stop_axis: str | None = None) -> jax.Array:
     """Mean undiscounted return of `episodes` full episodes (until termination or the time limit), each

@@ -24,6 +24,7 @@ from fdrl_jax import diagnostics
 from fdrl_jax.client import ClientFns, ClientState, make_client_update
 from fdrl_jax.communication import payload_bytes
 from fdrl_jax.config import Config, local_steps
+from fdrl_jax.evaluation import stops_early
 from fdrl_jax.sharding import CLIENTS
 from fdrl_jax.strategies.base import Strategy, is_network
 
@@ -111,13 +112,13 @@ def _make_federation(config: Config, env: DynamicEnv, strategy: Strategy) -> _Fe
     def make_round(lead: int, shared_reset: bool):
         """The round over `lead` leading axes: 1 = one run's clients, 2 = runs x clients. `shared_reset`:
         the clients' env steps share one reset conditional, and their evaluation ends with the last
-        episode's end. Not for `round`: under an outer vmap over runs the conditional becomes a select
+        episode's end where that pays (`stops_early`). Not for `round`: under an outer vmap over runs the conditional becomes a select
         (no saving, and a host call refuses a while loop's), and with the clients sharded its predicate
         would be an all-reduce on every env step."""
         per_run = (lambda f: f) if lead == 1 else jax.vmap
         local = _flat_local_phase(client, lead) if shared_reset else _vmap_flat(client.local_phase, (0, None), lead)
-        evaluate = _vmap_flat(functools.partial(client.evaluate, stop_axis=CLIENTS if shared_reset else None),
-                              (0, 0, 0, 0), lead)
+        stop_axis = CLIENTS if shared_reset and stops_early(env) else None
+        evaluate = _vmap_flat(functools.partial(client.evaluate, stop_axis=stop_axis), (0, 0, 0, 0), lead)
 
         def round_fn(state: FedState, round_index: jax.Array) -> tuple[FedState, dict]:
             t0 = round_index * n_local

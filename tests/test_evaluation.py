@@ -6,7 +6,7 @@ import pytest
 import envs
 from envs import DynamicEnv
 from fdrl_jax.config import Config
-from fdrl_jax.evaluation import evaluate
+from fdrl_jax.evaluation import evaluate, stops_early
 from fdrl_jax.td3 import init_agent, make_td3
 
 
@@ -80,3 +80,9 @@ def test_ending_with_the_last_episode_gives_the_returns_of_stepping_to_the_time_
     run = lambda stop_axis: jax.jit(jax.vmap(lambda c, k: evaluate(td3, env, variables, c, k, episodes,
                                                                    stop_axis=stop_axis), axis_name="clients"))
     np.testing.assert_array_equal(run("clients")(centres, keys), run(None)(centres, keys))
+
+
+def test_the_evaluation_ends_early_only_where_episodes_end_and_a_step_is_costly():
+    stops = {name: stops_early(DynamicEnv(envs.TASKS[name]))
+             for name in ("pendulum", "cartpole", "halfcheetah", "hopper", "lunarlander")}
+    assert stops == {"pendulum": False, "cartpole": False, "halfcheetah": False, "hopper": True, "lunarlander": True}
