@@ -28,7 +28,10 @@ def evaluate(td3: TD3, env: DynamicEnv, actor_variables: dict, centre, key: jax.
     `stop_axis`: the name of the vmapped axis of clients evaluated together, when the caller binds one
     and no other vmap is outside it. Their episodes then stop stepping once every one of them has ended,
     instead of at the time limit; the returns are the same."""
-    axes = stop_axis if episodes == 1 else (stop_axis, _EPISODES)  # all that the loop's predicate spans
+    # a host task's episodes on the client's one evaluation environment are played in turn: side by side
+    # they would all step that one environment
+    in_turn = episodes > 1 and like is not None and env.task.host
+    axes = stop_axis if episodes == 1 or in_turn else (stop_axis, _EPISODES)  # what the loop's predicate spans
 
     def episode(k):
         k_reset, k_steps = jax.random.split(k)
@@ -56,4 +59,6 @@ def evaluate(td3: TD3, env: DynamicEnv, actor_variables: dict, centre, key: jax.
     keys = jax.random.split(key, episodes)
     if episodes == 1:  # the default: a size-1 vmap would batch the whole episode (MJX's loops too) once more
         return episode(keys[0])
+    if in_turn:
+        return jnp.mean(jax.lax.map(episode, keys))
     return jnp.mean(jax.vmap(episode, axis_name=_EPISODES)(keys))

@@ -86,3 +86,25 @@ def test_the_evaluation_ends_early_only_where_episodes_end_and_a_step_is_costly(
     stops = {name: stops_early(DynamicEnv(envs.TASKS[name]))
              for name in ("pendulum", "cartpole", "halfcheetah", "hopper", "lunarlander")}
     assert stops == {"pendulum": False, "cartpole": False, "halfcheetah": False, "hopper": True, "lunarlander": True}
+
+
+def test_a_host_tasks_episodes_on_its_one_evaluation_environment_are_played_in_turn():
+    # two clients, three episodes each on the client's own evaluation environment (as the round passes it):
+    # side by side the three would all step that one environment
+    task = envs.TASKS["lunarlander"]
+    env = DynamicEnv(task)
+    td3 = make_td3(Config(task="lunarlander"), env.obs_dim, env.act_dim, env.max_action)
+    variables = init_agent(td3, jax.random.key(0), jax.random.key(1)).actor.variables
+    centres = jax.vmap(env.sample_centre)(jax.random.split(jax.random.key(2), 2))
+    keys = jax.random.split(jax.random.key(3), 2)
+    like = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(4), 2), centres)
+    made = len(task.pool)
+    got = jax.jit(jax.vmap(lambda c, k, l: evaluate(td3, env, variables, c, k, 3, l, stop_axis="clients"),
+                           axis_name="clients"))(centres, keys, like)
+    assert len(task.pool) == made  # no environment made for the episodes
+    act_step = _stepper(td3, env, variables)
+    for i in range(2):
+        centre = jax.tree.map(lambda x: x[i], centres)
+        refs = [_reference_return(td3, env, variables, centre, k, act_step)[0] for k in jax.random.split(keys[i], 3)]
+        np.testing.assert_allclose(float(got[i]), np.mean(refs), rtol=1e-5)
+    env.release(env.host_handles(like))
