@@ -44,16 +44,21 @@ def test_evaluation_is_the_mean_of_reference_episodes_cut_at_termination(episode
     np.testing.assert_allclose(float(got), np.mean(refs), rtol=1e-6)
 
 
-@pytest.mark.parametrize("stop_axis", [None, "clients"])
-def test_a_host_tasks_evaluation_steps_each_environment_only_until_its_episode_ends(monkeypatch, stop_axis):
-    # three clients' LunarLanders under vmap: the host steps only the landers still flying, and with the
-    # clients' axis named the loop ends with the last one's episode instead of at the time limit
+def _lunar_landers(n: int):
+    """(task, env, td3, untrained actor's variables, `n` clients' centres, `n` keys) of LunarLander."""
     task = envs.TASKS["lunarlander"]
     env = DynamicEnv(task)
     td3 = make_td3(Config(task="lunarlander"), env.obs_dim, env.act_dim, env.max_action)
     variables = init_agent(td3, jax.random.key(0), jax.random.key(1)).actor.variables
-    centres = jax.vmap(env.sample_centre)(jax.random.split(jax.random.key(2), 3))
-    keys = jax.random.split(jax.random.key(3), 3)
+    centres = jax.vmap(env.sample_centre)(jax.random.split(jax.random.key(2), n))
+    return task, env, td3, variables, centres, jax.random.split(jax.random.key(3), n)
+
+
+@pytest.mark.parametrize("stop_axis", [None, "clients"])
+def test_a_host_tasks_evaluation_steps_each_environment_only_until_its_episode_ends(monkeypatch, stop_axis):
+    # three clients' LunarLanders under vmap: the host steps only the landers still flying, and with the
+    # clients' axis named the loop ends with the last one's episode instead of at the time limit
+    task, env, td3, variables, centres, keys = _lunar_landers(3)
     stepped, calls, step, active_only = [], [], task.pool.step, envs.host._active_only
     monkeypatch.setattr(task.pool, "step", lambda handles, *args: stepped.append(len(handles)) or step(handles, *args))
     monkeypatch.setattr(envs.host, "_active_only",
@@ -91,12 +96,7 @@ def test_the_evaluation_ends_early_only_where_episodes_end_and_a_step_is_costly(
 def test_a_host_tasks_episodes_on_its_one_evaluation_environment_are_played_in_turn():
     # two clients, three episodes each on the client's own evaluation environment (as the round passes it):
     # side by side the three would all step that one environment
-    task = envs.TASKS["lunarlander"]
-    env = DynamicEnv(task)
-    td3 = make_td3(Config(task="lunarlander"), env.obs_dim, env.act_dim, env.max_action)
-    variables = init_agent(td3, jax.random.key(0), jax.random.key(1)).actor.variables
-    centres = jax.vmap(env.sample_centre)(jax.random.split(jax.random.key(2), 2))
-    keys = jax.random.split(jax.random.key(3), 2)
+    task, env, td3, variables, centres, keys = _lunar_landers(2)
     like = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(4), 2), centres)
     made = len(task.pool)
     got = jax.jit(jax.vmap(lambda c, k, l: evaluate(td3, env, variables, c, k, 3, l, stop_axis="clients"),
