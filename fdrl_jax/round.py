@@ -78,11 +78,8 @@ def _flat_local_phase(client: ClientFns, lead: int) -> Callable:
     return _vmap_flat(functools.partial(client.local_phase, reset_axis=CLIENTS), (0, None), lead)
 
 
-def _make_federation(config: Config, env: DynamicEnv, strategy: Strategy) -> _Federation:
-    client = make_client_update(config, env, strategy)
-    n_local = local_steps(config)
-    k = config.clients
-
+def _make_inits(client: ClientFns, strategy: Strategy, k: int) -> tuple[Callable, Callable]:
+    """(init of one run, init of a leading runs axis with the clients on one flat axis)."""
     def run_keys(key: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
         """(the shared weights' key, the clients' keys (K,), their centres' keys (K,), the run's key)."""
         k_weights, k_clients, k_centres, k_run = jax.random.split(key, 4)
@@ -107,14 +104,23 @@ def _make_federation(config: Config, env: DynamicEnv, strategy: Strategy) -> _Fe
         clients = jax.vmap(strategy.init_clients)(clients)
         return FedState(clients, jax.vmap(strategy.init_server)(clients), k_run)
 
+    return init, runs_init
+
+
+def _make_federation(config: Config, env: DynamicEnv, strategy: Strategy) -> _Federation:
+    client = make_client_update(config, env, strategy)
+    n_local = local_steps(config)
+    k = config.clients
+
+    init, runs_init = _make_inits(client, strategy, k)
     exchange = _make_exchange(strategy, k, config.diagnose_returns)
 
     def make_round(lead: int, shared_reset: bool):
         """The round over `lead` leading axes: 1 = one run's clients, 2 = runs x clients. `shared_reset`:
         the clients' env steps share one reset conditional, and their evaluation ends with the last
-        episode's end where that pays (`stops_early`). Not for `round`: under an outer vmap over runs the conditional becomes a select
-        (no saving, and a host call refuses a while loop's), and with the clients sharded its predicate
-        would be an all-reduce on every env step."""
+        episode's end where that pays (`stops_early`). Not for `round`: under an outer vmap over runs the
+        conditional becomes a select (no saving, and a host call refuses a while loop's), and with the
+        clients sharded its predicate would be an all-reduce on every env step."""
         per_run = (lambda f: f) if lead == 1 else jax.vmap
         local = _flat_local_phase(client, lead) if shared_reset else _vmap_flat(client.local_phase, (0, None), lead)
         stop_axis = CLIENTS if shared_reset and stops_early(env) else None
