@@ -48,6 +48,10 @@ NOISE_MODES = ("additive", "append")
 _STEP_NOISE, _RESET_NOISE = 1, 2  # fold_in tags: noise streams apart from the physics keys
 
 
+def _is_episode(x) -> bool:
+    return isinstance(x, EpisodeState)
+
+
 @dataclass(frozen=True)
 class DynamicEnv:
     """A task made heterogeneous (per-client centre), dynamic (per-episode re-draw) and noisy.
@@ -142,9 +146,8 @@ class DynamicEnv:
         (`HostTask.reattach`); the tree itself where the task is not a host task."""
         if not self.task.host:
             return tree
-        is_episode = lambda x: isinstance(x, EpisodeState)
-        again = lambda x: x.replace(physics=self.task.reattach(x.physics, x.params, x.t)) if is_episode(x) else x
-        return jax.tree.map(again, tree, is_leaf=is_episode)
+        again = lambda x: x.replace(physics=self.task.reattach(x.physics, x.params, x.t)) if _is_episode(x) else x
+        return jax.tree.map(again, tree, is_leaf=_is_episode)
 
     def host_handles(self, tree) -> np.ndarray:
         """The handles of the host environments in `tree` (a round state, say: this process's shards of
@@ -152,8 +155,7 @@ class DynamicEnv:
         state gave them: an environment is reset in place, never replaced."""
         if not self.task.host:
             return np.zeros(0, np.int64)
-        is_episode = lambda x: isinstance(x, EpisodeState)
-        handles = [x.physics.handle for x in jax.tree.leaves(tree, is_leaf=is_episode) if is_episode(x)]
+        handles = [x.physics.handle for x in jax.tree.leaves(tree, is_leaf=_is_episode) if _is_episode(x)]
         local = lambda a: [s.data for s in a.addressable_shards] if isinstance(a, jax.Array) else [a]
         parts = [np.asarray(p, np.int64).reshape(-1) for h in handles for p in local(h)]
         return np.concatenate(parts) if parts else np.zeros(0, np.int64)

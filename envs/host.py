@@ -139,6 +139,16 @@ class HostTask(Task):
         seeds, actions, raw, steps = flat(env.seed), flat(env.actions), flat(env.raw_obs), flat(t)
         params = {k: flat(v) for k, v in params.items()}
         handles, obs = self.pool.open(np.full(len(seeds), -1, np.int32), seeds, params)
+        try:
+            self._replay(handles, obs, seeds, actions, raw, steps, params)
+        except ReplayMismatch:
+            self.pool.release(handles)  # the environments made for the replay go with it
+            raise
+        return env.replace(handle=jnp.asarray(handles.reshape(lead)))
+
+    def _replay(self, handles, obs, seeds, actions, raw, steps, params) -> None:
+        """Steps `handles` (reset, their observations `obs`) through their recorded actions; raises
+        `ReplayMismatch` where one ends early or does not give the recorded observation `raw`."""
         for k in range(int(steps.max(initial=0))):
             idx = np.flatnonzero(steps > k)
             _, stepped, terminated, truncated, _ = self.pool.step(
@@ -153,7 +163,6 @@ class HostTask(Task):
             raise ReplayMismatch(f"{self.name}: {len(wrong)} of {len(obs)} environments replayed from their "
                                  "seeds and actions do not give the observations recorded (the environment "
                                  "keeps state across its resets or is not deterministic)")
-        return env.replace(handle=jnp.asarray(handles.reshape(lead)))
 
 
 def _active_only(step: Callable, obs_dim: int) -> Callable:
