@@ -19,10 +19,11 @@ def _cell_run(root, table, task, label, setting, seeds, rounds=3, suffix="", **c
     folder.mkdir(parents=True)
     paper = paper_results().get((table, task, label, setting))
     config = {"task": task, "method": label.split("+")[-1].lower(), "seeds": len(seeds), "rounds": rounds,
-              "clients": 5, "local_steps": 20, **config}
+              "clients": 5, "local_steps": None, **config}  # the task's period, resolved in the record beside it
     cell = {"table": table, "row": f"{label} ({setting})" if setting else label, "column": task,
             "setting": setting, "paper": list(paper) if paper else None}
-    (folder / "config.json").write_text(json.dumps({"config": config, "label": label, "cell": cell}))
+    (folder / "config.json").write_text(json.dumps({"config": config, "label": label, "cell": cell,
+                                                                   "local_steps": 20}))
     rows = [{"round": r, "seed": s, "eval_return": v} for r in range(rounds) for s, v in enumerate(seeds)]
     (folder / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
     (folder / "summary.json").write_text(json.dumps({
