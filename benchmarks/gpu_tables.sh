@@ -3,7 +3,7 @@
 #   bash benchmarks/gpu_tables.sh PART LIMIT
 # PART:
 #   gym     Tables 2 to 5 on CartPole and Pendulum: 10 seeds a cell, the paper's schedule (500 rounds), one
-#           process per table
+#           process per table; the cells that are Table 2's configurations are copied from it (--reuse)
 #   box2d   Table 2 on LunarLander and BipedalWalkerHardcore, 10 seeds, one process per task: stepped on
 #           the host by gymnasium, each process's environments in HOST_WORKERS worker processes (default
 #           7); a resume replays each environment's episode from its checkpoint (envs/host.py)
@@ -67,13 +67,32 @@ box2d() {  # box2d TASK: Table 2's cells of TASK, resumed where an earlier call 
 case $part in
   gym)
     export XLA_PYTHON_CLIENT_MEM_FRACTION=0.2  # four processes on one card
+    # each table's own cells side by side; the 16 that are Table 2's configurations (Table 3's Ours+X,
+    # Table 4's 50% sparsity, Table 5's 5 clients) are copied from Table 2 once it is done (--reuse)
+    if [[ -n $only_method ]]; then
+      own=([2]="t2-pendulum-ours+sccd" [3]="t3-pendulum-st+sccd" [4]="*pendulum-ours+sccd-sparsity0.7"
+           [5]="*pendulum-ours+sccd-clients10")
+      shared=([3]="t3-pendulum-ours+sccd" [4]="*pendulum-ours+sccd-sparsity0.5" [5]="*pendulum-ours+sccd-clients5")
+      t2_cells=1
+    else
+      own=([2]="cartpole,pendulum" [3]="t3-*-st+*,t3-*-am+*" [4]="*sparsity0.7,*sparsity0.9" [5]="*clients10,*clients15")
+      shared=([3]="t3-*-ours+*" [4]="*sparsity0.5" [5]="*clients5")
+      t2_cells=12
+    fi
     for n in 2 3 4 5; do
-      only="cartpole,pendulum"
-      [[ -n $only_method ]] && only="t$n-pendulum-ours+sccd*"
-      table "$n" "t$n" "$limit" --only "$only" --seeds "$gym_seeds" --scale "$gym_scale" --resume \
+      table "$n" "t$n" "$limit" --only "${own[$n]}" --seeds "$gym_seeds" --scale "$gym_scale" --resume \
         --checkpoint-every "$((ckpt * 10))" &
     done
     wait
+    done_t2=$(ls "$root"/t2/t2-{cartpole,pendulum}-*/summary.json 2>/dev/null | wc -l)
+    if ((done_t2 < t2_cells)); then
+      echo "   Table 2 has $done_t2 of its $t2_cells CartPole and Pendulum cells: the shared cells wait for it"
+    else
+      for n in 3 4 5; do
+        table "$n" "t$n-shared" "$limit" --only "${shared[$n]}" --seeds "$gym_seeds" --scale "$gym_scale" \
+          --resume --reuse "$root/t2"
+      done
+    fi
     ;;
   box2d)
     export XLA_PYTHON_CLIENT_MEM_FRACTION=0.45  # two processes on one card

@@ -88,9 +88,11 @@ def group_cells(cells: list[Cell]) -> list[list[Cell]]:
     return list(groups.values())
 
 
-def check_controls(force: bool, resume: bool, tensorboard: bool) -> None:
+def check_controls(force: bool, resume: bool, tensorboard: bool, reuse: list | None = None) -> None:
     """Conflicting or unavailable run controls, refused before anything is compiled or written."""
     if force and resume:
         raise RunError("force and resume: choose one (force starts the cells over, resume continues them)")
+    if force and reuse:
+        raise RunError("force and reuse: choose one (force reruns the cells, reuse copies finished runs of them)")
     if tensorboard and (why := tensorboard_missing()):
         raise RunError(f"tensorboard: {why}")

@@ -108,6 +108,7 @@ def _add_table(sub) -> None:
     table.add_argument("--seeds", type=ft.positive_int, default=5, help="seeds per cell (default: 5)")
     table.add_argument("--report", action="store_true", help="write the report when the table is done")
     _run_control(table, "runs/tableN")
+    _add_reuse(table)
 
 
 def _add_grid(sub) -> None:
@@ -117,6 +118,13 @@ def _add_grid(sub) -> None:
     grid.add_argument("--only", type=ft.patterns, default=None, help="comma list of cell-name patterns")
     grid.add_argument("--report", action="store_true", help="write the report when the grid is done")
     _run_control(grid, "runs/<the grid file's name without .toml>")
+    _add_reuse(grid)
+
+
+def _add_reuse(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--reuse", type=ft.runs_folders, default=None, metavar="FOLDERS",
+                   help="comma list of folders of runs: a cell of the same configuration as a finished run "
+                        "there gets a copy of it instead of a run (Table 4's 50%% sparsity is Table 2's Ours+X)")
 
 
 def _add_report(sub) -> None:
@@ -149,14 +157,14 @@ def _version() -> str:
 
 # the flags of `fdrl run`, `table` and `grid` that say how to run, not what
 _CONTROL = ("no_progress", "force", "resume", "checkpoint_every", "tensorboard", "devices", "host_workers",
-            "coordinator", "num_processes", "process_id", "coordinator_timeout", "compile_only")
+            "coordinator", "num_processes", "process_id", "coordinator_timeout", "compile_only", "reuse")
 
 
 def run_config(argv: list[str]) -> Config:
     """The validated Config that `fdrl run ARGV` runs (ConfigError on a bad value, as the command)."""
     args = vars(_parser().parse_args(["run", *argv]))
     for key in (*_CONTROL, "command", "out", "name"):
-        args.pop(key)
+        args.pop(key, None)
     return validate(build_dataclass(Config, args))
 
 
@@ -201,7 +209,7 @@ def _main(argv: list[str] | None) -> int:
         return bench_learner(args)
     if command == "report":
         return _report(args["folder"], args["out"], args["iqm"], not args["no_plots"])
-    control = {k: args.pop(k) for k in _CONTROL}
+    control = {k: args.pop(k, None) for k in _CONTROL}  # `fdrl run` has no --reuse
     out, prog = args.pop("out"), f"fdrl {command}"
     try:
         name, config, cells, out = _what_to_run(command, args, out)
@@ -260,7 +268,7 @@ def _run(prog: str, control: dict, name: str | None, config: Config | None, cell
             if cells is None:
                 run(config, out, name, **kw)
                 return 0
-            _, errors = run_cells(cells, out, **kw)
+            _, errors = run_cells(cells, out, reuse=control["reuse"], **kw)
     except (TaskUnavailable, RunError, ConfigError) as err:
         sys.stderr.write(f"{prog}: error: {err}\n")
         return getattr(err, "code", 2)

@@ -85,6 +85,20 @@ def folder(text: str) -> str:
     return text
 
 
+def runs_folders(text: str) -> list[Path]:
+    """A comma list of existing folders that hold run folders (not one run's own folder)."""
+    paths = [_path(t.strip(), "folder") for t in text.split(",") if t.strip()]
+    if not paths:
+        raise argparse.ArgumentTypeError(f"expected a comma list of folders of runs, got {text!r}")
+    for path in paths:
+        if not (_exists(path, text) and path.is_dir()):
+            raise argparse.ArgumentTypeError(f"{str(path)!r} is not a folder")
+        if (path / "config.json").is_file():
+            raise argparse.ArgumentTypeError(f"{str(path)!r} is one run's folder; name the folder that holds "
+                                             f"the runs ({path.parent})")
+    return paths
+
+
 def json_file(text: str) -> str:
     """A new file, in a folder that exists: the rows are written after each measurement, and a file that
     this command did not create is never replaced."""

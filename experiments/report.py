@@ -43,7 +43,9 @@ def load_runs(folder: Path) -> tuple[list[dict], list[str]]:
         raise ReportError(f"folder: {folder} is not a directory")
     one = (folder / "config.json").exists()  # one run's own folder
     runs, unfinished = [], []
-    for path in [folder] if one else sorted(p for p in folder.iterdir() if (p / "config.json").exists()):
+    # hidden folders are never runs (safe_name): a copy that `--reuse` was assembling when it was killed
+    for path in [folder] if one else sorted(p for p in folder.iterdir()
+                                            if not p.name.startswith(".") and (p / "config.json").exists()):
         f = RunFolder(path)
         try:
             meta = _read_json(path / "config.json")
@@ -96,8 +98,10 @@ def _checked_run(f: RunFolder, meta: Any, summary: Any) -> dict:
     finals = summary.get("final_return_seeds")
     _need(isinstance(finals, list) and len(finals) == seeds and all(map(_number, finals)),
           "summary.json final_return_seeds", f"a list of {seeds} numbers (one per seed)")
+    steps = meta.get("local_steps")  # the resolved period, where the config leaves it to the task (None)
     return {"name": f.path.name, "cell": cell, "summary": summary, "folder": f, "seeds": seeds, "label": label,
-            "config": config, "rows": _checked_rows(f, seeds)}
+            "config": config, "local_steps": steps if isinstance(steps, int) else config.get("local_steps"),
+            "rows": _checked_rows(f, seeds)}
 
 
 def _checked_rows(f: RunFolder, seeds: int) -> list[dict]:

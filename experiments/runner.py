@@ -17,19 +17,27 @@ from fdrl_jax.config import Config, validate
 from experiments.cells import Cell, RunError, check_controls, group_cells
 from experiments.device_memory import program_bytes
 from experiments.group_run import group_summaries, run_group, run_planned_group
+from experiments.reuse import reuse_finished
 from experiments.planning import check_fits, lower_plan, plan_to_fit, timed_compile
 from experiments.run_folder import RunFolder, name_error, safe_name, same_config
 
 
 def run_cells(cells: list[Cell], out_root: str | Path, compile_workers: int | None = None, *, force: bool = False,
               resume: bool = False, checkpoint_every: int = 0, progress: bool = True, tensorboard: bool = False,
-              console: Console | None = None, devices: int | None = None) -> tuple[list[dict], list[RunError]]:
+              console: Console | None = None, devices: int | None = None,
+              reuse: list[Path] | None = None) -> tuple[list[dict], list[RunError]]:
     """Every group in turn; a group that fails does not stop the others. Returns (summaries, errors).
+    `reuse`: folders whose finished runs of a cell's configuration are copied instead of run (experiments.reuse).
 
     All groups are traced first and compiled ahead in a thread pool (`compile_workers`, default: the CPU
     count), so that a table of many programs compiles in parallel while the first groups already run."""
-    check_controls(force, resume, tensorboard)
+    check_controls(force, resume, tensorboard, reuse)
     console = console or Console()
+    if reuse and jax.process_count() > 1:  # each process would copy, and plan before the others' copies
+        raise RunError(f"reuse: a job of {jax.process_count()} processes does not copy runs; copy them in "
+                       "one process first (the same command without the job's flags)")
+    if reuse:
+        reuse_finished(cells, out_root, reuse, console)
     kw = dict(force=force, resume=resume, checkpoint_every=checkpoint_every, progress=progress,
               tensorboard=tensorboard, console=console, devices=devices)
     summaries, errors = [], []

@@ -1,6 +1,8 @@
 """The experiment layer: presets, grid validation, batching, resume, NaN handling, skip and reports."""
+import contextlib
 import dataclasses
 import json
+import shutil
 
 import envs
 import numpy as np
@@ -12,7 +14,9 @@ from experiments.cli import main
 from experiments.grid import load_grid
 from experiments.presets import table_cells
 from experiments.cells import Cell, Interrupted, RunError
+from experiments.reuse import reuse_finished
 from experiments.runner import run_cells, run_group
+from experiments.run_folder import safe_name
 from fdrl_jax.config import ConfigError, TD3Config
 from tests.helpers import TINY, TINY_ARGV, small_config, tiny_grid
 
@@ -273,6 +277,42 @@ def test_grid_batches_noise_levels_skips_finished_cells_and_reports(tmp_path, ca
     err = capsys.readouterr().err
     assert f"{out / cells[2].name} is not a run folder written by fdrl (summary.json: JSONDecodeError" in err and err.count("\n") == 1
     assert (out / "report.md").read_text() == report
+
+
+def test_reuse_copies_a_finished_run_of_the_same_configuration_and_leaves_started_folders(tmp_path, capsys):
+    source, out = tmp_path / "t2", tmp_path / "t4"
+    assert main(["run", *TINY_ARGV, "--name", "src", "--out", str(source), "--no-progress"]) == 0
+    grid = tmp_path / "h.toml"
+    grid.write_text(tiny_grid("h").replace('method = ["QAvg", "ST+QAvg"]\n"env.obs_noise" = [0.0, 1.0]',
+                                          'method = ["QAvg"]\nseed = [0, 1]'))
+    same, other = load_grid(grid)  # seed 0 is TINY's run; seed 1 is not
+    for argv, why in ((["--reuse", str(source / "src")], "is one run's folder"),
+                      (["--reuse", str(tmp_path / "none")], "is not a folder"),
+                      (["--reuse", str(source), "--force"], "force and reuse: choose one")):
+        with pytest.raises(SystemExit) if "folder" in why else contextlib.nullcontext():  # argparse's, or ours
+            assert main(["grid", str(grid), "--out", str(out), "--no-progress", *argv]) == 2
+        err = capsys.readouterr().err
+        assert why in err and err.count("\n") == 1 and not (out / same.name).exists()
+    (out / f".{same.name}.reuse.tmp").mkdir(parents=True)  # what a copy killed half-way leaves
+    (out / f".{same.name}.reuse.tmp" / "config.json").write_text("{trunc")
+    assert main(["grid", str(grid), "--out", str(out), "--no-progress", "--reuse", str(source), "--report"]) == 0
+    assert f"reuse {same.name}: the finished run {source / 'src'}" in capsys.readouterr().out
+    assert _rows(out / same.name) == _rows(source / "src") and _rows(out / other.name) != _rows(source / "src")
+    meta = json.loads((out / same.name / "config.json").read_text())
+    summary = json.loads((out / same.name / "summary.json").read_text())
+    assert meta["name"] == same.name and meta["cell"]["setting"] == "seed=0" and meta["batched_with"] == ["src"]
+    assert meta["reused_from"] == summary["reused_from"] == str(source / "src")
+    assert summary["run_dir"] == str(out / same.name) and not (out / same.name / "checkpoint").exists()
+    assert "| QAvg (seed=0) |" in (out / "report.md").read_text()  # the hidden leftover is no run
+    assert main(["grid", str(grid), "--out", str(out), "--no-progress", "--reuse", str(source)]) == 0
+    assert capsys.readouterr().out.count("skip ") == 2
+    # a folder holding what a rerun would lose is never replaced: its run is the planner's to continue
+    started = tmp_path / "t5" / safe_name(same.name)
+    started.mkdir(parents=True)
+    shutil.copyfile(source / "src" / "config.json", started / "config.json")
+    (started / "metrics.jsonl").write_text((source / "src" / "metrics.jsonl").read_text().splitlines()[0] + "\n")
+    assert reuse_finished([same], tmp_path / "t5", [source]) == [] and not (started / "summary.json").exists()
+    assert reuse_finished([same], tmp_path / "t6", [source]) == [same.name]
 
 
 def test_bench_counts_updates_and_bytes_per_client(capsys):

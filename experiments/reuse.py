@@ -1,0 +1,74 @@
+"""Finished runs taken from other folders (`--reuse`) for cells of the same configuration.
+
+The paper's tables share cells: Table 3's Ours+X, Table 4's 50% sparsity and Table 5's 5 clients are
+Table 2's configurations. A cell whose configuration (seeds included) equals a finished run's under a
+`--reuse` folder is given a copy of that run, its config.json and summary.json naming the cell, instead of
+being run again. The copy is assembled in a hidden folder beside the cell's and renamed into place, so a
+kill leaves either no copy or a whole one; checkpoints are not copied (a finished run is not resumed).
+"""
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+from rich.console import Console
+
+from experiments.cells import Cell, RunError
+from experiments.run_folder import RunFolder, safe_name, same_config, write_json
+
+
+def finished_runs(sources: list[Path]) -> list[RunFolder]:
+    """The finished runs directly under each source folder, in name order."""
+    runs = []
+    for source in sources:
+        if not source.is_dir():
+            raise RunError(f"reuse: {source} is not a folder; name folders that hold finished runs")
+        runs += [f for f in map(RunFolder, sorted(source.iterdir())) if f.summary_path.is_file()
+                 and f.recorded_config() is not None and not f.path.name.startswith(".")]
+    return runs
+
+
+def reuse_finished(cells: list[Cell], out_root: str | Path, sources: list[Path],
+                   console: Console | None = None) -> list[str]:
+    """Copy into `out_root` a finished run of each cell's configuration found under `sources`, where the
+    cell's own folder holds nothing a rerun would lose (no rounds, no checkpoint, no foreign files) and
+    is not finished. Returns the names of the cells given a copy."""
+    console = console or Console()
+    runs = finished_runs(sources)
+    reused = []
+    for cell in cells:
+        target = RunFolder(Path(out_root) / safe_name(cell.name))
+        config = cell.config.to_dict()
+        recorded = target.recorded_config()
+        if target.summary_path.exists() or target.started() or target.foreign_files() or (
+                recorded is not None and not same_config(recorded, config)):  # the planner says what to do
+            continue
+        source = next((f for f in runs if f.path.resolve() != target.path.resolve()
+                       and same_config(f.recorded_config(), config)), None)
+        if source is None:
+            continue
+        _copy_run(source, target, cell)
+        console.print(f"[dim]reuse {cell.name}: the finished run {source.path} (same configuration)[/]",
+                      soft_wrap=True)
+        reused.append(cell.name)
+    return reused
+
+
+def _copy_run(source: RunFolder, target: RunFolder, cell: Cell) -> None:
+    """`source`'s record as `cell`'s run: metrics.jsonl as it is, config.json and summary.json naming the
+    cell and the run they came from."""
+    staging = target.path.with_name(f".{target.path.name}.reuse.tmp")
+    shutil.rmtree(staging, ignore_errors=True)  # what a killed copy left
+    staging.mkdir(parents=True)
+    shutil.copyfile(source.metrics_path, staging / "metrics.jsonl")
+    meta = json.loads((source.path / "config.json").read_text())
+    meta.update(name=cell.name, reused_from=str(source.path))
+    if cell.spec is not None:
+        meta["cell"] = cell.spec._asdict()
+    write_json(staging / "config.json", meta)
+    summary = {**source.summary(), "run_dir": str(target.path), "reused_from": str(source.path)}
+    write_json(staging / "summary.json", summary)
+    if target.path.exists():  # nothing in it that a rerun would lose: a config.json, an empty checkpoint folder
+        shutil.rmtree(target.path)
+    staging.rename(target.path)
