@@ -27,6 +27,7 @@ from fdrl_jax.config import Config, local_steps
 from experiments.cells import Cell, Interrupted, RunError, check_controls, stop_requests
 from experiments.checkpoint import Checkpoints
 from experiments.device_memory import on_out_of_memory
+from experiments.folder_lock import locked
 from experiments.metrics_writer import CellRecord
 from experiments.planning import Plan, check_fits, lower_plan, plan_devices, plan_to_fit, timed_compile
 from experiments.restore import initial_state
@@ -66,11 +67,12 @@ def run_planned_group(group: list[Cell], out_root: str | Path, *, force: bool, r
     t_start = time.perf_counter()
     compiled, compile_s = compiled.result() if compiled is not None else timed_compile(lower_plan(plan))
     check_fits(plan, compiled)  # before any state is made or folder written to
-    if force and not resume:  # started over: a later --resume must not find the old run's checkpoints
-        _drop_checkpoints(plan.todo)
-    # what is opened from here (checkpoint managers, logs, writers) is closed on leaving this block, whichever
-    # step fails: a resume that cannot read, an initial state too large for the device, a full disk
+    # what is opened from here (folder locks, checkpoint managers, logs, writers) is closed on leaving this
+    # block, whichever step fails: a resume that cannot read, an initial state too large for the device, a full disk
     with contextlib.ExitStack() as opened:
+        _claim(plan.todo, force, opened)
+        if force and not resume:  # started over: a later --resume must not find the old run's checkpoints
+            _drop_checkpoints(plan.todo)
         session = _start(plan, compiled, group, opened, bool(checkpoint_every or resume), resume, tensorboard,
                          console)
         _run_chunks(session, checkpoint_every, progress, on_chunk)
@@ -87,6 +89,19 @@ def _announce(plan: Plan, out_root: str | Path, console: Console) -> None:
     console.print(f"[bold]{config.label}[/] on {config.task}: {config.clients} clients × {seeds} run(s) "
                   f"({', '.join(c.name for c, _ in plan.todo)}), {config.rounds} rounds × {local_steps(config)} "
                   f"steps → {out_root}")
+
+
+def _claim(todo: list[tuple[Cell, RunFolder]], force: bool, opened: contextlib.ExitStack) -> None:
+    """Lock each cell's folder for this group (folder_lock), then check that no other process finished
+    it while this one planned and compiled. A job of several processes shares its folders, so it does
+    not lock them."""
+    if jax.process_count() > 1:
+        return
+    for c, f in todo:
+        opened.enter_context(locked(f.path))
+        if not force and f.finished(c.config.to_dict()):
+            raise RunError(f"{f.path}: another fdrl process finished this run while this one was starting it; "
+                           "the same command again skips it")
 
 
 def _drop_checkpoints(todo: list[tuple[Cell, RunFolder]]) -> None:

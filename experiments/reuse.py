@@ -4,7 +4,8 @@ The paper's tables share cells: Table 3's Ours+X, Table 4's 50% sparsity and Tab
 Table 2's configurations. A cell whose configuration (seeds included) equals a finished run's under a
 `--reuse` folder is given a copy of that run, its config.json and summary.json naming the cell, instead of
 being run again. The copy is assembled in a hidden folder beside the cell's and renamed into place, so a
-kill leaves either no copy or a whole one; checkpoints are not copied (a finished run is not resumed).
+kill leaves either no copy or a whole one; checkpoints are not copied (a finished run is not resumed). A
+cell that another process is running is left to it.
 """
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ from pathlib import Path
 from rich.console import Console
 
 from experiments.cells import Cell, RunError
+from experiments.folder_lock import locked
 from experiments.run_folder import RunFolder, safe_name, same_config, write_json
 
 
@@ -32,27 +34,36 @@ def finished_runs(sources: list[Path]) -> list[RunFolder]:
 def reuse_finished(cells: list[Cell], out_root: str | Path, sources: list[Path],
                    console: Console | None = None) -> list[str]:
     """Copy into `out_root` a finished run of each cell's configuration found under `sources`, where the
-    cell's own folder holds nothing a rerun would lose (no rounds, no checkpoint, no foreign files) and
-    is not finished. Returns the names of the cells given a copy."""
+    cell's own folder is `_replaceable`. Returns the names of the cells given a copy."""
     console = console or Console()
     runs = finished_runs(sources)
     reused = []
     for cell in cells:
-        target = RunFolder(Path(out_root) / safe_name(cell.name))
-        config = cell.config.to_dict()
-        recorded = target.recorded_config()
-        if target.summary_path.exists() or target.started() or target.foreign_files() or (
-                recorded is not None and not same_config(recorded, config)):  # the planner says what to do
-            continue
+        target, config = RunFolder(Path(out_root) / safe_name(cell.name)), cell.config.to_dict()
         source = next((f for f in runs if f.path.resolve() != target.path.resolve()
                        and same_config(f.recorded_config(), config)), None)
-        if source is None:
+        if source is None or not _replaceable(target, config):
             continue
-        _copy_run(source, target, cell)
+        try:
+            with locked(target.path):  # not while another process runs the cell
+                if not _replaceable(target, config):  # it started meanwhile
+                    continue
+                _copy_run(source, target, cell)
+        except RunError as err:
+            console.print(f"[yellow]reuse {cell.name}: not copied: {err}[/]", soft_wrap=True)
+            continue
         console.print(f"[dim]reuse {cell.name}: the finished run {source.path} (same configuration)[/]",
                       soft_wrap=True)
         reused.append(cell.name)
     return reused
+
+
+def _replaceable(target: RunFolder, config: dict) -> bool:
+    """The folder holds nothing a rerun would lose: no summary, rounds, checkpoint or foreign file, and no
+    record of another configuration (those are the planner's to refuse or continue)."""
+    recorded = target.recorded_config()
+    return not (target.summary_path.exists() or target.started() or target.foreign_files()
+                or (recorded is not None and not same_config(recorded, config)))
 
 
 def _copy_run(source: RunFolder, target: RunFolder, cell: Cell) -> None:
@@ -69,6 +80,6 @@ def _copy_run(source: RunFolder, target: RunFolder, cell: Cell) -> None:
     write_json(staging / "config.json", meta)
     summary = {**source.summary(), "run_dir": str(target.path), "reused_from": str(source.path)}
     write_json(staging / "summary.json", summary)
-    if target.path.exists():  # nothing in it that a rerun would lose: a config.json, an empty checkpoint folder
-        shutil.rmtree(target.path)
+    # nothing in it that a rerun would lose (a config.json, an empty checkpoint folder, the lock file held)
+    shutil.rmtree(target.path)
     staging.rename(target.path)

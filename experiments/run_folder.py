@@ -11,8 +11,9 @@ finished cell is skipped unless forced.
 The order of a run's writes, and why a kill (SIGKILL included) after any of them leaves a folder that
 `--resume` continues, or a plain rerun starts, to the rows of a run never killed (tests/test_kills.py):
 
-1. The cell's folder, and its empty checkpoint folder where checkpoints are kept: a folder with nothing
-   recorded is not a started run (`RunFolder.started`), and an empty checkpoint folder is not foreign.
+1. The cell's folder and its lock file, held from here to the group's end (experiments.folder_lock), and
+   its empty checkpoint folder where checkpoints are kept: a folder with nothing recorded is not a
+   started run (`RunFolder.started`), and neither the lock nor an empty checkpoint folder is foreign.
 2. summary.json removed (a forced or resumed cell): without it the cell is unfinished, so continued.
 3. config.json, to a temporary file renamed over it: the old file or the new, never half of one; a
    temporary left by a kill is ignored (`is_temporary`).
@@ -37,6 +38,7 @@ from typing import Any
 import numpy as np
 
 FINAL_WINDOW = 10  # the paper's final return: mean over the last 10 rounds
+LOCK_FILE = ".lock"  # held by the process writing the folder (experiments.folder_lock)
 
 
 def write_text(path: str | Path, text: str) -> None:
@@ -170,11 +172,12 @@ class RunFolder:
 
     def foreign_files(self) -> bool:
         """Whether the folder holds files but no readable config.json of a run. What a run killed before
-        its config.json was written leaves does not count: its half-written temporary files, and the
-        empty checkpoint folder that opening its checkpoints makes."""
+        its config.json was written leaves does not count: its half-written temporary files, its lock
+        file, and the empty checkpoint folder that opening its checkpoints makes."""
         if not self.path.is_dir() or self.recorded_config() is not None:
             return False
-        ours = lambda p: is_temporary(p) or (p == self.checkpoint_path and p.is_dir() and not any(p.iterdir()))
+        ours = lambda p: is_temporary(p) or p.name == LOCK_FILE or (
+            p == self.checkpoint_path and p.is_dir() and not any(p.iterdir()))
         return any(not ours(p) for p in self.path.iterdir())
 
     def summary(self) -> dict:

@@ -2,6 +2,7 @@
 import contextlib
 import dataclasses
 import json
+import os
 import shutil
 
 import envs
@@ -10,10 +11,11 @@ import pytest
 
 from envs.host import ReplayMismatch
 from experiments import device_memory, group_run, planning, runner
-from experiments.cli import main
+from experiments.cli import main, run_config
 from experiments.grid import load_grid
 from experiments.presets import table_cells
 from experiments.cells import Cell, Interrupted, RunError
+from experiments.folder_lock import locked
 from experiments.reuse import reuse_finished
 from experiments.runner import run_cells, run_group
 from experiments.run_folder import safe_name
@@ -313,6 +315,26 @@ def test_reuse_copies_a_finished_run_of_the_same_configuration_and_leaves_starte
     (started / "metrics.jsonl").write_text((source / "src" / "metrics.jsonl").read_text().splitlines()[0] + "\n")
     assert reuse_finished([same], tmp_path / "t5", [source]) == [] and not (started / "summary.json").exists()
     assert reuse_finished([same], tmp_path / "t6", [source]) == [same.name]
+
+
+def test_a_cell_another_process_is_writing_is_refused_in_one_line_and_left_as_it_is(tmp_path, capsys):
+    out = tmp_path / "out"
+    with locked(out / "src"):  # another writer: a second open file, as another process's would be
+        with pytest.raises(RunError, match=rf"being written by another fdrl process \(pid {os.getpid()}\)"):
+            with locked(out / "src"):
+                pass
+        assert main(["run", *TINY_ARGV, "--name", "src", "--out", str(out), "--no-progress"]) == 2
+        err = capsys.readouterr().err
+        assert f"{out / 'src'} is being written by another fdrl process" in err and err.count("\n") == 1
+        assert sorted(p.name for p in (out / "src").iterdir()) == [".lock"]
+    # released with its holder; the lock file left behind is not a foreign file
+    assert main(["run", *TINY_ARGV, "--name", "src", "--out", str(out), "--no-progress"]) == 0
+    assert (out / "src" / "summary.json").exists() and not (out / "src-1").exists()
+    cell = Cell("copy", run_config(TINY_ARGV))
+    with locked(tmp_path / "t" / "copy"):  # a copy is never made into a folder another process holds
+        assert reuse_finished([cell], tmp_path / "t", [out]) == []
+    assert "reuse copy: not copied" in capsys.readouterr().out
+    assert reuse_finished([cell], tmp_path / "t", [out]) == ["copy"]
 
 
 def test_bench_counts_updates_and_bytes_per_client(capsys):
