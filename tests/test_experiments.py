@@ -8,6 +8,7 @@ import shutil
 import envs
 import numpy as np
 import pytest
+from rich.console import Console
 
 from envs.host import ReplayMismatch
 from experiments import device_memory, group_run, planning, runner
@@ -331,6 +332,13 @@ def test_a_cell_another_process_is_writing_is_refused_in_one_line_and_left_as_it
     assert main(["run", *TINY_ARGV, "--name", "src", "--out", str(out), "--no-progress"]) == 0
     assert (out / "src" / "summary.json").exists() and not (out / "src-1").exists()
     cell = Cell("copy", run_config(TINY_ARGV))
+    plan = planning.plan_group([Cell("late", cell.config)], out)  # planned while unfinished, then finished
+    assert main(["run", *TINY_ARGV, "--name", "late", "--out", str(out), "--no-progress"]) == 0
+    before = (out / "late" / "metrics.jsonl").read_bytes()
+    with pytest.raises(RunError, match="another fdrl process finished this run while this one was starting it"):
+        group_run.run_planned_group(plan.group, out, plan=plan, force=False, resume=False, checkpoint_every=0,
+                                    progress=False, tensorboard=False, console=Console(quiet=True))
+    assert (out / "late" / "metrics.jsonl").read_bytes() == before
     with locked(tmp_path / "t" / "copy"):  # a copy is never made into a folder another process holds
         assert reuse_finished([cell], tmp_path / "t", [out]) == []
     assert "reuse copy: not copied" in capsys.readouterr().out
