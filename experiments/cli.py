@@ -252,11 +252,14 @@ def _run(prog: str, control: dict, name: str | None, config: Config | None, cell
     from envs.host_pool import host_workers
     from experiments.cells import Cell, Interrupted, RunError
     from experiments.runner import compile_groups, run, run_cells
+    from fdrl_jax import compile_cache
 
     kw = dict(progress=not control["no_progress"], force=control["force"], resume=control["resume"],
               checkpoint_every=control["checkpoint_every"], tensorboard=control["tensorboard"],
               devices=control["devices"])
     try:
+        if not control["compile_only"]:  # which times compiling, as `fdrl bench` does: no cache for either
+            compile_cache.use()
         _distributed(control["coordinator"], control["num_processes"], control["process_id"],
                      control["coordinator_timeout"])
         if why := ft.platform_error():

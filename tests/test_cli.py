@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 
 from experiments.cli import main
+from fdrl_jax import compile_cache
 from fdrl_jax.config import AuxConfig, Config, ConfigError, parse_method, validate
 from tests.helpers import TINY_ARGV
 
@@ -225,6 +226,30 @@ def test_sigterm_and_ctrl_c_finish_the_chunk_checkpoint_and_exit(tmp_path, sig, 
     stopped = int(err.split("interrupted after round ")[1].split(";")[0])
     assert 1 <= stopped < 200 and (tmp_path / "t" / "checkpoint" / str(stopped)).is_dir()
     assert len((tmp_path / "t" / "metrics.jsonl").read_text().splitlines()) == stopped
+
+
+def test_runs_compile_through_one_persistent_cache_that_the_environment_places_or_turns_off(tmp_path, monkeypatch):
+    for name in ("FDRL_COMPILE_CACHE", "JAX_COMPILATION_CACHE_DIR", "XDG_CACHE_HOME"):
+        monkeypatch.delenv(name, raising=False)
+    assert compile_cache.folder() == Path.home() / ".cache" / "fdrl_jax" / "xla"
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert compile_cache.folder() == tmp_path / "xdg" / "fdrl_jax" / "xla"
+    monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "jax"))  # JAX's own setting comes next
+    assert compile_cache.folder() == tmp_path / "jax"
+    monkeypatch.setenv("FDRL_COMPILE_CACHE", str(tmp_path / "ours"))  # and ours first
+    assert compile_cache.folder() == tmp_path / "ours"
+    monkeypatch.setenv("FDRL_COMPILE_CACHE", "off")
+    assert compile_cache.folder() is None and compile_cache.use() is None
+    (tmp_path / "file").write_text("")
+    monkeypatch.setenv("FDRL_COMPILE_CACHE", str(tmp_path / "file" / "xla"))  # cannot be made: no cache
+    assert compile_cache.use() is None
+    env = {k: v for k, v in os.environ.items() if k not in ("JAX_COMPILATION_CACHE_DIR", "FDRL_COMPILE_CACHE")}
+    env["XDG_CACHE_HOME"] = str(tmp_path / "xdg")
+    root = Path(__file__).resolve().parent.parent
+    done = subprocess.run([sys.executable, "-m", "experiments.cli", "run", "--out", str(tmp_path / "runs"),
+                           "--no-progress", *TINY_ARGV], cwd=root, env=env, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert any(p.name.endswith("-cache") for p in (tmp_path / "xdg" / "fdrl_jax" / "xla").iterdir())
 
 
 def test_console_script_entry_point_help():

@@ -87,13 +87,10 @@ def handle(request: dict, store: Callable[[], dict]) -> dict:
 
 def compile_cache() -> None:
     """The programs of every process of the app (ServerApp, worker, ClientApp) are compiled once per machine
-    and read back from JAX's persistent cache by the later processes."""
-    import jax
+    and read back from JAX's persistent cache by the later processes (fdrl_jax.compile_cache)."""
+    from fdrl_jax import compile_cache as cache
 
-    path = os.environ.get("FDRL_COMPILE_CACHE", str(Path.home() / ".cache" / "fdrl_jax" / "xla"))
-    jax.config.update("jax_compilation_cache_dir", path)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
+    cache.use(every_program=True)
 
 
 def folder() -> Path:
