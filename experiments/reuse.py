@@ -68,17 +68,19 @@ def _replaceable(target: RunFolder, config: dict) -> bool:
 
 def _copy_run(source: RunFolder, target: RunFolder, cell: Cell) -> None:
     """`source`'s record as `cell`'s run: metrics.jsonl as it is, config.json and summary.json naming the
-    cell and the run they came from."""
+    cell and the run that made the record."""
     staging = target.path.with_name(f".{target.path.name}.reuse.tmp")
     shutil.rmtree(staging, ignore_errors=True)  # what a killed copy left
     staging.mkdir(parents=True)
     shutil.copyfile(source.metrics_path, staging / "metrics.jsonl")
+    summary = source.summary()
+    origin = summary.get("reused_from") or str(source.path)  # a copy's copy names the run that ran
     meta = json.loads((source.path / "config.json").read_text())
-    meta.update(name=cell.name, reused_from=str(source.path))
+    meta.update(name=cell.name, reused_from=origin)
     if cell.spec is not None:
         meta["cell"] = cell.spec._asdict()
     write_json(staging / "config.json", meta)
-    summary = {**source.summary(), "run_dir": str(target.path), "reused_from": str(source.path)}
+    summary = {**summary, "run_dir": str(target.path), "reused_from": origin}
     write_json(staging / "summary.json", summary)
     # nothing in it that a rerun would lose (a config.json, an empty checkpoint folder, the lock file held)
     shutil.rmtree(target.path)

@@ -316,6 +316,9 @@ def test_reuse_copies_a_finished_run_of_the_same_configuration_and_leaves_starte
     (started / "metrics.jsonl").write_text((source / "src" / "metrics.jsonl").read_text().splitlines()[0] + "\n")
     assert reuse_finished([same], tmp_path / "t5", [source]) == [] and not (started / "summary.json").exists()
     assert reuse_finished([same], tmp_path / "t6", [source]) == [same.name]
+    assert reuse_finished([same], tmp_path / "t7", [tmp_path / "t6"]) == [same.name]  # a copy's copy
+    assert json.loads((tmp_path / "t7" / safe_name(same.name) / "summary.json").read_text())["reused_from"] == \
+        str(source / "src")
 
 
 def test_a_cell_another_process_is_writing_is_refused_in_one_line_and_left_as_it_is(tmp_path, capsys):
