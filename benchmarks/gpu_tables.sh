@@ -3,8 +3,8 @@
 #   bash benchmarks/gpu_tables.sh PART LIMIT
 # PART:
 #   gym     Tables 2 to 5 on CartPole and Pendulum: 10 seeds a cell, the paper's schedule (CartPole 500 rounds
-#           x 20 steps, Pendulum 60 x 100), one
-#           process per table; the cells that are Table 2's configurations are copied from it (--reuse)
+#           x 20 steps, Pendulum 60 x 100), one process per table; the cells that are Table 2's
+#           configurations are copied from it (--reuse)
 #   box2d   Table 2 on LunarLander and BipedalWalkerHardcore, 10 seeds, one process per task: stepped on
 #           the host by gymnasium, each process's environments in HOST_WORKERS worker processes (default
 #           7); a resume replays each environment's episode from its checkpoint (envs/host.py)
