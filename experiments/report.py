@@ -223,8 +223,13 @@ def _table_lines(table, members: list[dict], with_iqm: bool) -> list[str]:
     windows = {r["cell"]["column"]: r["summary"].get("final_window", 10) for r in members}
     window = (str(next(iter(windows.values()))) if len(set(windows.values())) == 1
               else " / ".join(f"{w} ({c})" for c, w in windows.items()))
-    return lines + ["", f"Final return: mean of the global model's return over the last {window} rounds; "
-                    f"mean ± std over {'/'.join(map(str, seeds))} seeds.", ""]
+    copied = [f"{r['cell']['row']} on {r['cell']['column']} ({r['summary']['reused_from']})" for r in members
+              if isinstance(r["summary"].get("reused_from"), str)]
+    lines += ["", f"Final return: mean of the global model's return over the last {window} rounds; "
+              f"mean ± std over {'/'.join(map(str, seeds))} seeds.", ""]
+    if copied:  # the same numbers as the run they came from, by construction
+        lines += [f"Runs of the same configuration, copied (`--reuse`): {'; '.join(copied)}.", ""]
+    return lines
 
 
 def _write_csv(path: Path, runs: list[dict], with_iqm: bool) -> None:

@@ -306,7 +306,9 @@ def test_reuse_copies_a_finished_run_of_the_same_configuration_and_leaves_starte
     assert meta["name"] == same.name and meta["cell"]["setting"] == "seed=0" and meta["batched_with"] == ["src"]
     assert meta["reused_from"] == summary["reused_from"] == str(source / "src")
     assert summary["run_dir"] == str(out / same.name) and not (out / same.name / "checkpoint").exists()
-    assert "| QAvg (seed=0) |" in (out / "report.md").read_text()  # the hidden leftover is no run
+    report = (out / "report.md").read_text()
+    assert "| QAvg (seed=0) |" in report  # the hidden leftover is no run
+    assert f"Runs of the same configuration, copied (`--reuse`): QAvg (seed=0) on pendulum ({source / 'src'})." in report
     assert main(["grid", str(grid), "--out", str(out), "--no-progress", "--reuse", str(source)]) == 0
     assert capsys.readouterr().out.count("skip ") == 2
     # a folder holding what a rerun would lose is never replaced: its run is the planner's to continue
