@@ -8,7 +8,11 @@ host (gymnasium, MuJoCo C), so those compile each time.
     otherwise                   JAX_COMPILATION_CACHE_DIR where set (JAX's own setting), else
                                 $XDG_CACHE_HOME/fdrl_jax/xla (~/.cache/fdrl_jax/xla)
 
-The least recently used programs are removed past MAX_BYTES (JAX's eviction, where filelock is installed).
+In a folder of our own (the first or the last), the least recently used programs are removed past
+MAX_BYTES: JAX's eviction, where filelock is installed. JAX's eviction reads an access-time file beside each
+program and fails every write where one is missing, as it is for the programs that a process without
+eviction wrote, so those are given one (`_stamp`) first. A folder that JAX_COMPILATION_CACHE_DIR names is
+used as JAX's own settings have it.
 """
 from __future__ import annotations
 
@@ -50,9 +54,23 @@ def use(every_program: bool = False) -> Path | None:
     if not os.access(path, os.W_OK | os.X_OK):
         return None
     jax.config.update("jax_compilation_cache_dir", str(path))
-    if importlib.util.find_spec("filelock") is not None:  # JAX's eviction needs it
+    ours = not os.environ.get("JAX_COMPILATION_CACHE_DIR") or os.environ.get("FDRL_COMPILE_CACHE", "").strip()
+    if ours and importlib.util.find_spec("filelock") is not None:  # JAX's eviction needs it
+        _stamp(path)
         jax.config.update("jax_compilation_cache_max_size", MAX_BYTES)
     if every_program:
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
         jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
     return path
+
+
+def _stamp(path: Path) -> None:
+    """An access-time file (JAX's format: nanoseconds, 8 bytes little-endian) for each program without
+    one, its modification time: written by a process without eviction, it counts as used then."""
+    for program in path.glob("*-cache"):
+        atime = program.with_name(program.name.removesuffix("-cache") + "-atime")
+        try:
+            if not atime.exists():
+                atime.write_bytes(program.stat().st_mtime_ns.to_bytes(8, "little"))
+        except OSError:  # removed meanwhile by another process's eviction
+            continue

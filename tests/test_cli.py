@@ -243,13 +243,22 @@ def test_runs_compile_through_one_persistent_cache_that_the_environment_places_o
     (tmp_path / "file").write_text("")
     monkeypatch.setenv("FDRL_COMPILE_CACHE", str(tmp_path / "file" / "xla"))  # cannot be made: no cache
     assert compile_cache.use() is None
+    # a program that a process without eviction wrote has no access time, without which JAX's eviction
+    # fails every later write: it gets one, its modification time
+    cache = tmp_path / "xdg" / "fdrl_jax" / "xla"
+    cache.mkdir(parents=True)
+    (cache / "jit_other-0123-cache").write_bytes(b"x")
     env = {k: v for k, v in os.environ.items() if k not in ("JAX_COMPILATION_CACHE_DIR", "FDRL_COMPILE_CACHE")}
     env["XDG_CACHE_HOME"] = str(tmp_path / "xdg")
     root = Path(__file__).resolve().parent.parent
     done = subprocess.run([sys.executable, "-m", "experiments.cli", "run", "--out", str(tmp_path / "runs"),
                            "--no-progress", *TINY_ARGV], cwd=root, env=env, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
-    assert any(p.name.endswith("-cache") for p in (tmp_path / "xdg" / "fdrl_jax" / "xla").iterdir())
+    assert "compilation cache" not in done.stderr  # JAX's warning of a write that failed
+    written = [p for p in cache.iterdir() if p.name.endswith("-cache") and p.name != "jit_other-0123-cache"]
+    assert written and all(p.with_name(p.name[:-len("cache")] + "atime").exists() for p in written)
+    stamp = (cache / "jit_other-0123-atime").read_bytes()
+    assert int.from_bytes(stamp, "little") == (cache / "jit_other-0123-cache").stat().st_mtime_ns
 
 
 def test_console_script_entry_point_help():
