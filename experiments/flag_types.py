@@ -77,9 +77,7 @@ def folder(text: str) -> str:
     existing = next(p for p in (path, *path.parents) if _exists(p, text))
     if not existing.is_dir():
         raise argparse.ArgumentTypeError(f"{text!r}: {existing} is a file, not a folder")
-    if (existing / "config.json").is_file() and (existing / "metrics.jsonl").is_file():
-        raise argparse.ArgumentTypeError(f"{text!r} is one run's folder; name the folder that holds the runs "
-                                         f"({existing.parent})")
+    _refuse_one_run(existing, repr(text))
     if not _writable(existing):
         raise argparse.ArgumentTypeError(f"{text!r}: cannot write in {existing}")
     return text
@@ -93,10 +91,15 @@ def runs_folders(text: str) -> list[Path]:
     for path in paths:
         if not (_exists(path, text) and path.is_dir()):
             raise argparse.ArgumentTypeError(f"{str(path)!r} is not a folder")
-        if (path / "config.json").is_file():
-            raise argparse.ArgumentTypeError(f"{str(path)!r} is one run's folder; name the folder that holds "
-                                             f"the runs ({path.parent})")
+        _refuse_one_run(path, repr(str(path)))
     return paths
+
+
+def _refuse_one_run(path: Path, shown: str) -> None:
+    """Where a folder of runs is asked for, one run's own folder is refused, with the folder above it."""
+    if (path / "config.json").is_file() and (path / "metrics.jsonl").is_file():
+        raise argparse.ArgumentTypeError(f"{shown} is one run's folder; name the folder that holds the runs "
+                                         f"({path.parent})")
 
 
 def json_file(text: str) -> str:

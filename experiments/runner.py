@@ -33,10 +33,10 @@ def run_cells(cells: list[Cell], out_root: str | Path, compile_workers: int | No
     count), so that a table of many programs compiles in parallel while the first groups already run."""
     check_controls(force, resume, tensorboard, reuse)
     console = console or Console()
-    if reuse and jax.process_count() > 1:  # each process would copy, and plan before the others' copies
-        raise RunError(f"reuse: a job of {jax.process_count()} processes does not copy runs; copy them in "
-                       "one process first (the same command without the job's flags)")
     if reuse:
+        if jax.process_count() > 1:  # each process would copy, and plan before the others' copies
+            raise RunError(f"reuse: a job of {jax.process_count()} processes does not copy runs; copy them in "
+                           "one process first (the same command without the job's flags)")
         reuse_finished(cells, out_root, reuse, console)
     kw = dict(force=force, resume=resume, checkpoint_every=checkpoint_every, progress=progress,
               tensorboard=tensorboard, console=console, devices=devices)

@@ -125,7 +125,7 @@ def _budget(runs: list[dict]) -> str:
     for r in runs:
         c = r["config"]
         by_task.setdefault(r["cell"]["column"], set()).add(
-            (c.get("seeds"), c.get("clients"), c.get("rounds"), r.get("local_steps", c.get("local_steps"))))
+            (c.get("seeds"), c.get("clients"), c.get("rounds"), r["local_steps"]))
     parts = []
     for task, budgets in by_task.items():
         text = " / ".join(f"{s} seeds, {k} clients, {n} rounds × {m} steps" for s, k, n, m in sorted(budgets, key=str))

@@ -26,15 +26,20 @@ OFF = ("off", "0", "false", "no")
 
 def folder() -> Path | None:
     """The cache folder that the environment asks for, or None for none."""
+    return _chosen()[0]
+
+
+def _chosen() -> tuple[Path | None, bool]:
+    """(the folder, whether it is ours to evict from rather than JAX_COMPILATION_CACHE_DIR's)."""
     asked = os.environ.get("FDRL_COMPILE_CACHE", "").strip()
     if asked.lower() in OFF:
-        return None
+        return None, False
     if asked:
-        return Path(asked)
+        return Path(asked), True
     if jax_own := os.environ.get("JAX_COMPILATION_CACHE_DIR"):
-        return Path(jax_own)
+        return Path(jax_own), False
     base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
-    return Path(base) / "fdrl_jax" / "xla"
+    return Path(base) / "fdrl_jax" / "xla", True
 
 
 def use(every_program: bool = False) -> Path | None:
@@ -44,7 +49,7 @@ def use(every_program: bool = False) -> Path | None:
     processes that build the same few programs again and again (the Flower app)."""
     import jax
 
-    path = folder()
+    path, ours = _chosen()
     if path is None:
         return None
     try:
@@ -54,7 +59,6 @@ def use(every_program: bool = False) -> Path | None:
     if not os.access(path, os.W_OK | os.X_OK):
         return None
     jax.config.update("jax_compilation_cache_dir", str(path))
-    ours = not os.environ.get("JAX_COMPILATION_CACHE_DIR") or os.environ.get("FDRL_COMPILE_CACHE", "").strip()
     if ours and importlib.util.find_spec("filelock") is not None:  # JAX's eviction needs it
         _stamp(path)
         jax.config.update("jax_compilation_cache_max_size", MAX_BYTES)
