@@ -69,14 +69,17 @@ def mujoco_warnings_logged():
     """MuJoCo's compiler warnings go to the logger, not to MUJOCO_LOG.TXT in the working directory
     (MuJoCo's default, which left that file beside every halfcheetah run: Brax's own model sets the
     deprecated settotalmass), and Brax's notice that it is no longer maintained is not shown. The
-    previous handler and warning filters are restored."""
+    previous handler and warning filters are restored. Newer MuJoCo raises its compiler's warnings as
+    Python warnings (`MjSpec.compile`): those, and any other warning while a model loads, are logged too."""
     import mujoco
 
     old = mujoco.get_mju_user_warning()
     mujoco.set_mju_user_warning(lambda message: _log.info("MuJoCo: %s", message))
     try:
-        with warnings.catch_warnings():
+        with warnings.catch_warnings(record=True) as caught:
             warnings.filterwarnings("ignore", "Brax System, piplines and environments are not actively", UserWarning)
             yield
     finally:
         mujoco.set_mju_user_warning(old)
+    for caught_warning in caught:
+        _log.info("%s: %s", caught_warning.category.__name__, caught_warning.message)

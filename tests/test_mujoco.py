@@ -46,6 +46,7 @@ def test_loading_a_task_leaves_the_output_and_working_directory_clean(tmp_path):
     # sets the deprecated settotalmass, which MuJoCo would write to MUJOCO_LOG.TXT here
     code = ("import logging, mujoco; logging.basicConfig(level=logging.INFO, format='LOG %(message)s');"
             "from envs.mujoco import brax_env; brax_env('halfcheetah');"
+            "from envs.mujoco_host import host_model; host_model('halfcheetah');"
             "assert mujoco.get_mju_user_warning() is None")
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
     done = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True)
@@ -54,6 +55,8 @@ def test_loading_a_task_leaves_the_output_and_working_directory_clean(tmp_path):
     logged = [line for line in done.stderr.splitlines() if line.startswith("LOG ")]
     assert any("settotalmass" in line for line in logged), done.stderr
     assert "not actively being maintained" not in done.stderr
+    # newer MuJoCo's compiler warns through Python's warnings (host_model's MjSpec.compile): logged as well
+    assert [line for line in done.stderr.splitlines() if not line.startswith("LOG ")] == [], done.stderr
     assert list(tmp_path.iterdir()) == []
 
 
