@@ -1,15 +1,21 @@
 #!/usr/bin/env bash
 # The MuJoCo figures of BENCHMARKS.md (MuJoCo C against MJX), from the repository root on a GPU machine:
 #   bash benchmarks/gpu_mujoco.sh PART [OUTDIR]
-# PART: bench TASK... (Ours+QAvg's client-updates/s at K = 5, 5 x 5 seeds and 500 on both engines; the
-# pieces of a step at K = 5 on MuJoCo C for halfcheetah; a gym:ID task at K = 5 on its host path) or curve LIMIT (halfcheetah, psi = 0, QAvg and
-# Ours+QAvg side by side on the paper's schedule, 5 clients x 100 rounds x 10,000 steps, resumed from
-# runs/curve where an earlier call left it) or profile TASK... (where the env piece's time goes on MuJoCo C at
-# K = 5 and 500: benchmarks/profile_env.py's rows with the traces' summary; the jax.profiler traces
-# themselves, tens of MB, go to TRACES, default runs/traces) or hostcall TASK... (Ours+QAvg at K = 5, 1 and
-# 5 seeds, through jax.pure_callback (FDRL_PURE_CALLBACK=1), the pipeline's host call, and that with
-# `--update-order sample-first` (the physics beside the update), alternated ALTERNATIONS times, default 3). Each step has its own limit (timeout's SIGTERM lets a run
-# finish its round and checkpoint). SMALL=1 shrinks every size, to check the script on a CPU.
+# PART:
+#   bench TASK...    Ours+QAvg's client-updates/s at K = 5, 5 x 5 seeds and 500 on both engines; the pieces of
+#                    a step at K = 5 on MuJoCo C for halfcheetah; a gym:ID task at K = 5 on its host path.
+#                    ENGINES (default mujoco,mjx) and SIZES (default "small large": K = 5 with 1 and 5 seeds,
+#                    K = 500) narrow it
+#   curve LIMIT      halfcheetah, psi = 0, QAvg and Ours+QAvg side by side on the paper's schedule, 5 clients x
+#                    100 rounds x 10,000 steps, resumed from runs/curve where an earlier call left it
+#   profile TASK...  where the env piece's time goes on MuJoCo C at K = 5 and 500: benchmarks/profile_env.py's
+#                    rows with the traces' summary; the jax.profiler traces themselves, tens of MB, go to
+#                    TRACES, default runs/traces
+#   hostcall TASK... Ours+QAvg at K = 5, 1 and 5 seeds, through jax.pure_callback (FDRL_PURE_CALLBACK=1), the
+#                    pipeline's host call, and that with `--update-order sample-first` (the physics beside
+#                    the update), alternated ALTERNATIONS times, default 3
+# Each step has its own limit (timeout's SIGTERM lets a run finish its round and checkpoint). SMALL=1 shrinks
+# every size, to check the script on a CPU.
 set -uo pipefail
 part=${1:?part: bench TASK..., hostcall TASK..., curve LIMIT or profile TASK...}
 shift
@@ -46,16 +52,17 @@ curve() {  # curve METHOD LIMIT: one run of the paper's schedule on MuJoCo C, re
 }
 
 case $part in
-  bench)
+  bench)  # ENGINES (default mujoco,mjx) and SIZES (default "small large") narrow it
+    engines=${ENGINES:-mujoco,mjx} sizes_wanted=${SIZES:-small large}
     for task in "$@"; do
       if [[ $task == gym:* ]]; then  # gymnasium's own MuJoCo C, stepped on the host: K = 5 only
         bench "${task#gym:}" "${LIMIT_SMALL:-240}" "$task" "$k1" 1
         continue
       fi
-      extra=(--backend mujoco,mjx)
+      extra=(--backend "$engines")
       [[ $task == halfcheetah ]] && extra+=(--pieces "$k1")
-      bench "$task-small" "${LIMIT_SMALL:-240}" "$task" "$k1" "1,$seeds" "${extra[@]}"
-      bench "$task-large" "${LIMIT_LARGE:-120}" "$task" "$k2" 1 --backend mujoco,mjx
+      [[ $sizes_wanted == *small* ]] && bench "$task-small" "${LIMIT_SMALL:-240}" "$task" "$k1" "1,$seeds" "${extra[@]}"
+      [[ $sizes_wanted == *large* ]] && bench "$task-large" "${LIMIT_LARGE:-120}" "$task" "$k2" 1 --backend "$engines"
     done
     ;;
   curve)
