@@ -10,7 +10,7 @@
 #                    100 rounds x 10,000 steps, resumed from runs/curve where an earlier call left it
 #   profile TASK...  where the env piece's time goes on MuJoCo C at K = 5 and 500: benchmarks/profile_env.py's
 #                    rows with the traces' summary; the jax.profiler traces themselves, tens of MB, go to
-#                    TRACES, default runs/traces
+#                    TRACES, default runs/traces; BATCHES (a comma list) for other sizes
 #   hostcall TASK... Ours+QAvg at K = 5, 1 and 5 seeds, through jax.pure_callback (FDRL_PURE_CALLBACK=1), the
 #                    pipeline's host call, and that with `--update-order sample-first` (the physics beside
 #                    the update), alternated ALTERNATIONS times, default 3
@@ -93,7 +93,7 @@ case $part in
     for task in "$@"; do
       echo "== profile $task (limit ${LIMIT_PROFILE:-240} s)"
       timeout -k 10 "${LIMIT_PROFILE:-240}" ${PYTHON:-python3} benchmarks/profile_env.py --task "$task" \
-        --batches "$k1,$k2" --steps "$steps" --trace "${TRACES:-runs/traces}" --out "$out/profile-$task.json" 2>&1 | quiet
+        --batches "${BATCHES:-$k1,$k2}" --steps "$steps" --trace "${TRACES:-runs/traces}" --out "$out/profile-$task.json" 2>&1 | quiet
     done
     ;;
   *) echo "part: got $part; allowed: bench TASK..., hostcall TASK..., curve LIMIT, profile TASK..."; exit 2 ;;
