@@ -52,7 +52,7 @@ curve() {  # curve METHOD LIMIT: one run of the paper's schedule on MuJoCo C, re
 }
 
 case $part in
-  bench)  # ENGINES (default mujoco,mjx) and SIZES (default "small large") narrow it
+  bench)
     engines=${ENGINES:-mujoco,mjx} sizes_wanted=${SIZES:-small large}
     for task in "$@"; do
       if [[ $task == gym:* ]]; then  # gymnasium's own MuJoCo C, stepped on the host: K = 5 only
