@@ -14,10 +14,13 @@
 #   hostcall TASK... Ours+QAvg at K = 5, 1 and 5 seeds, through jax.pure_callback (FDRL_PURE_CALLBACK=1), the
 #                    pipeline's host call, and that with `--update-order sample-first` (the physics beside
 #                    the update), alternated ALTERNATIONS times, default 3
+#   workers TASK...  Ours+QAvg at 5 x 5 seeds and K = 500 on MuJoCo C with the physics in worker processes
+#                    (--host-workers auto, the default) and in a pool of threads (0), alternated ALTERNATIONS
+#                    times, default 1
 # Each step has its own limit (timeout's SIGTERM lets a run finish its round and checkpoint). SMALL=1 shrinks
 # every size, to check the script on a CPU.
 set -uo pipefail
-part=${1:?part: bench TASK..., hostcall TASK..., curve LIMIT or profile TASK...}
+part=${1:?part: bench TASK..., hostcall TASK..., workers TASK..., curve LIMIT or profile TASK...}
 shift
 out=${OUT:-bench-out}
 mkdir -p "$out"
@@ -89,6 +92,16 @@ case $part in
       done
     done
     ;;
+  workers)
+    for task in "$@"; do
+      for ((i = 1; i <= ${ALTERNATIONS:-1}; i++)); do
+        for w in 0 auto; do
+          bench "$task-workers$w-$i" "${LIMIT_SMALL:-240}" "$task" "$k1" "$seeds" --backend mujoco --host-workers $w
+          bench "$task-large-workers$w-$i" "${LIMIT_LARGE:-120}" "$task" "$k2" 1 --backend mujoco --host-workers $w
+        done
+      done
+    done
+    ;;
   profile)
     for task in "$@"; do
       echo "== profile $task (limit ${LIMIT_PROFILE:-240} s)"
@@ -96,5 +109,6 @@ case $part in
         --batches "${BATCHES:-$k1,$k2}" --steps "$steps" --trace "${TRACES:-runs/traces}" --out "$out/profile-$task.json" 2>&1 | quiet
     done
     ;;
-  *) echo "part: got $part; allowed: bench TASK..., hostcall TASK..., curve LIMIT, profile TASK..."; exit 2 ;;
+  *) echo "part: got $part; allowed: bench TASK..., hostcall TASK..., workers TASK..., curve LIMIT, profile TASK..."
+     exit 2 ;;
 esac

@@ -7,8 +7,13 @@
   function only makes its outputs: the transfers both ways and the call's own latency, no physics;
   `callback_pure` the same through `jax.pure_callback`, which wraps every argument as a JAX array;
 - `callback_packed`: the same with one packed uint32 buffer each way instead of four arrays;
-- `physics`: HostPhysics.step called from NumPy on K slots (MuJoCo C and the thread pool, no JAX), and
-  `physics_1_thread` the same on one thread;
+- `physics`: HostPhysics.step called from NumPy on K slots (MuJoCo C, in the worker processes that
+  `--host-workers` gives K slots, `physics_workers` of them; no JAX), and `physics_1_thread` the same on
+  one thread in this process;
+- from THREADED_FROM slots up, the same without workers: `env_threads` (the env piece) and
+  `physics_threads` (pools of 2, 4, 8 and the default count of threads);
+- `rollout`: `mujoco.rollout` stepping the same K states in C on the pool's thread count, the Python
+  loop and its GIL taken out (the floor of the physics; it carries no solver warm start between calls);
 - `rest`: env - callback - physics, Brax's task code around the call and the kernels between.
 
 All in ms per env step of the whole batch (medians of --repeats calls). `--trace DIR` also writes a
@@ -31,8 +36,11 @@ import numpy as np
 
 from envs import make_env
 from envs.host_call import host_call
-from envs.mujoco_host import HostPhysics, host_env, host_model
+from envs.host_pool import host_workers, set_host_workers
+from envs.mujoco_host import host_env, host_model
+from envs.mujoco_physics import THREADED_FROM, HostPhysics, state_spec
 from experiments.bench_pieces import loop_seconds, trace_lines
+from experiments.flag_types import workers
 from fdrl_jax.config import EnvConfig
 from fdrl_jax.sharding import CLIENTS
 
@@ -117,6 +125,32 @@ def physics_ms(physics: HostPhysics, clients: int, steps: int, repeats: int) -> 
     return 1e3 * float(np.median(times)) / steps
 
 
+def rollout_ms(physics: HostPhysics, clients: int, steps: int, repeats: int) -> float:
+    """`mujoco.rollout` of `n_frames` substeps of K slots on the pool's thread count, chained from call to
+    call: the physics with no Python per environment."""
+    import mujoco
+    from mujoco import rollout
+
+    m, full = physics.model, mujoco.mjtState.mjSTATE_FULLPHYSICS
+    threads = 1 if clients < THREADED_FROM else physics.threads
+    ones = np.ones(clients)
+    exact = physics.reset(np.tile(m.qpos0, (clients, 1)), np.zeros((clients, m.nv)), ones, ones)[0]
+    data = [mujoco.MjData(m) for _ in range(threads)]
+    state = np.empty((clients, mujoco.mj_stateSize(m, full)))
+    for i, row in enumerate(exact.view(np.float64)):
+        mujoco.mj_setState(m, data[0], row, state_spec())
+        mujoco.mj_getState(m, data[0], state[i], full)
+    ctrl = np.zeros((clients, physics.n_frames, m.nu))
+    times = []
+    with rollout.Rollout(nthread=threads) as pool:
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            for _ in range(steps):
+                state = pool.rollout(m, data, state, ctrl)[0][:, -1]
+            times.append(time.perf_counter() - t0)
+    return 1e3 * float(np.median(times)) / steps
+
+
 def profile(task: str, clients: int, steps: int, repeats: int, trace: Path | None) -> dict:
     env, _ = host_env(task)
     row = {"task": task, "K": clients, "device": jax.devices()[0].device_kind,
@@ -127,11 +161,38 @@ def profile(task: str, clients: int, steps: int, repeats: int, trace: Path | Non
     row["callback_pure_ms"] = callback_ms(many, env.action_size, clients, steps, repeats, _pure_callback)
     row["callback_packed_ms"] = callback_packed_ms(many, env.action_size, clients, steps, repeats)
     row["physics_ms"] = physics_ms(many, clients, steps, repeats)
-    row["physics_1_thread_ms"] = physics_ms(one, clients, steps, repeats)
+    row["physics_workers"] = many.workers
+    with host_workers(0):
+        row["physics_1_thread_ms"] = physics_ms(one, clients, steps, repeats)
+    if clients >= THREADED_FROM:  # the same without worker processes: the pool of threads
+        with host_workers(0):
+            row["env_threads_ms"] = env_ms(task, clients, steps, repeats)
+            row["physics_threads_ms"] = {t: physics_ms(HostPhysics(host_model(task), env._n_frames, t), clients,
+                                                       steps, repeats) for t in (2, 4, 8, many.threads)}
+    try:  # a MuJoCo without the Rollout class still gives the rest of the row
+        row["rollout_ms"] = rollout_ms(many, clients, steps, repeats)
+    except (AttributeError, TypeError, ValueError) as e:
+        row["rollout_ms"], row["rollout_error"] = float("nan"), repr(e)
+    many.close()
     row["rest_ms"] = row["env_ms"] - row["callback_ms"] - row["physics_ms"]
     if trace is not None:
         row["trace"] = trace_lines(str(trace), steps, top=15, device_only=False)
     return row
+
+
+def summary(r: dict) -> str:
+    """A row's figures, one line each."""
+    lines = [f"{r['task']} K={r['K']} on {r['device']}, ms per env step of the batch:",
+             f"  env piece {r['env_ms']:.3f} = callback {r['callback_ms']:.3f} + physics {r['physics_ms']:.3f} "
+             f"({r['physics_workers']} worker processes) + rest {r['rest_ms']:.3f}",
+             f"  every client resetting at every step {r['reset_every_step_ms']:.3f}",
+             f"  callback: one packed buffer each way {r['callback_packed_ms']:.3f}, through jax.pure_callback "
+             f"{r['callback_pure_ms']:.3f}",
+             f"  physics on 1 thread {r['physics_1_thread_ms']:.3f}, mujoco.rollout {r['rollout_ms']:.3f}"]
+    if "env_threads_ms" in r:
+        pools = ", ".join(f"{t}: {ms:.3f}" for t, ms in r["physics_threads_ms"].items())
+        lines.append(f"  no workers: env piece {r['env_threads_ms']:.3f}, physics by threads {pools}")
+    return "\n".join(lines)
 
 
 def show_trace(lines: dict, share: float = 0.05, rows: int = 8) -> None:
@@ -154,19 +215,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=5, help="timed calls (default: 5)")
     parser.add_argument("--trace", type=Path, default=None, help="folder for a jax.profiler trace per K")
     parser.add_argument("--out", type=Path, default=None, help="JSON file for the rows")
+    parser.add_argument("--host-workers", type=workers, default="auto",
+                        help="worker processes for the physics, as fdrl run's (default: auto)")
     args = parser.parse_args(argv)
+    set_host_workers(args.host_workers)
     rows = []
     for k in (int(b) for b in args.batches.split(",")):
         trace = None if args.trace is None else args.trace / f"{args.task}-K{k}"
         rows.append(profile(args.task, k, args.steps, args.repeats, trace))
-        r = rows[-1]
-        print(f"{r['task']} K={k} on {r['device']}: env {r['env_ms']:.3f} ms/step = callback {r['callback_ms']:.3f}"
-              f" + physics {r['physics_ms']:.3f} (1 thread {r['physics_1_thread_ms']:.3f}) + rest "
-              f"{r['rest_ms']:.3f}; every client resetting at every step: {r['reset_every_step_ms']:.3f}; callback "
-              f"with one packed buffer each way: {r['callback_packed_ms']:.3f}; through jax.pure_callback: "
-              f"{r['callback_pure_ms']:.3f}", flush=True)
-        if "trace" in r:
-            show_trace(r["trace"])
+        print(summary(rows[-1]), flush=True)
+        if "trace" in rows[-1]:
+            show_trace(rows[-1]["trace"])
         if args.out is not None:
             args.out.write_text(json.dumps(rows, indent=1))
     return 0

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import atexit
 import contextlib
+import functools
 import multiprocessing
 import multiprocessing.util  # its exit handler first, so that the pools' (registered later) run before it
 import os
@@ -53,6 +54,11 @@ def host_workers(workers: int | str):
         yield
     finally:
         set_host_workers(before)
+
+
+def workers_for(n: int) -> int:
+    """The worker processes that the setting now gives a batch of `n` environments."""
+    return worker_count(_setting, n)
 
 
 def worker_count(setting: int | str, n: int) -> int:
@@ -144,25 +150,89 @@ def _main_unseen():
         main.__dict__.update(saved)
 
 
-def _serve(conn, make, apply) -> None:
-    """A worker's loop: (operation, arguments) in, its results (or the error's traceback) out. Ctrl-C and
-    SIGTERM reach the whole process group: the run's process finishes its chunk on them, so its workers
-    keep serving it, and end when it closes the pool or is gone."""
+def _serve(conn, factory) -> None:
+    """A worker's loop: (operation, arguments) in, the results of that method of `factory()`'s object (or
+    the error's traceback) out. Ctrl-C and SIGTERM reach the whole process group: the run's process
+    finishes its chunk on them, so its workers keep serving it, and end when it closes them or is gone."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    envs = Envs(make, apply)
+    served = factory()
     while True:
         try:
             op, args = conn.recv()
         except EOFError:  # the pool's process is gone
             op, args = "close", ()
         if op == "close":
-            envs.close()
+            getattr(served, "close", lambda: None)()
             return
         try:
-            conn.send(("ok", getattr(envs, op)(*args)))
+            conn.send(("ok", getattr(served, op)(*args)))
         except Exception:  # the pool raises it, named, in the program's process
             conn.send(("error", traceback.format_exc()))
+
+
+class Workers:
+    """Worker processes, each serving the object that `factory()` makes in it (`_serve`), forked from a
+    forkserver that imported `preload` first. Calls are the caller's to serialise."""
+
+    def __init__(self, factory: Callable[[], Any], preload: str | None, name: str):
+        self._factory, self._preload, self._name = factory, preload, name
+        self._running: list = []  # (connection, process) each
+
+    def __len__(self) -> int:
+        return len(self._running)
+
+    @property
+    def processes(self) -> list:
+        return [process for _, process in self._running]
+
+    def grow(self, count: int) -> None:
+        """Starts workers until `count` are running."""
+        if count <= len(self._running):
+            return
+        ctx = multiprocessing.get_context("forkserver")  # a fork of this multi-threaded process could deadlock
+        if self._preload:
+            ctx.set_forkserver_preload([self._preload])  # each worker a fork of one that imported it
+        if not self._running:  # before multiprocessing's own exit handler, which would wait on them
+            atexit.register(self.close)
+        with _main_unseen():
+            while len(self._running) < count:
+                parent, child = ctx.Pipe()
+                process = ctx.Process(target=_serve, args=(child, self._factory), daemon=True,
+                                      name="fdrl-" + self._name.replace(" ", "-"))
+                process.start()
+                child.close()
+                self._running.append((parent, process))
+
+    def send(self, w: int, op: str, *args) -> None:
+        self._running[w][0].send((op, args))
+
+    def receive(self, w: int):
+        conn, process = self._running[w]
+        try:
+            status, value = conn.recv()
+        except EOFError:
+            process.join(1)
+            raise RuntimeError(f"{self._name} worker {w} ended (exit code {process.exitcode})") from None
+        if status == "error":
+            raise RuntimeError(f"{self._name} worker {w} failed:\n{value}")
+        return value
+
+    def call(self, w: int, op: str, *args):
+        self.send(w, op, *args)
+        return self.receive(w)
+
+    def close(self) -> None:
+        """Ends every worker (each closes what it serves)."""
+        for conn, process in self._running:
+            try:
+                conn.send(("close", ()))
+            except OSError:
+                pass
+            process.join(5)
+            if process.is_alive():
+                process.kill()
+        self._running = []
 
 
 class EnvPool:
@@ -176,7 +246,7 @@ class EnvPool:
         self._make, self._apply = make, apply
         self._local = Envs(make, apply)
         self._owner = np.zeros(0, np.int64)  # per handle: its worker, or -1 for this process
-        self._workers: list = []  # (connection, process) each
+        self._workers = Workers(functools.partial(Envs, make, apply), _module(make), "host environment")
         self._lock = threading.Lock()
 
     def __len__(self) -> int:
@@ -215,7 +285,7 @@ class EnvPool:
     def open_count(self) -> int:
         """The environments open, in this process and in the workers."""
         with self._lock:
-            counts = [self._local.count()] + [self._call(w, "count") for w in range(len(self._workers))]
+            counts = [self._local.count()] + [self._workers.call(w, "count") for w in range(len(self._workers))]
         return int(sum(c[0][0] for c in counts))
 
     def _place(self, new: np.ndarray) -> np.ndarray:
@@ -226,10 +296,11 @@ class EnvPool:
         if count == 0 or len(new) == 0:
             return np.full(len(new), -1)
         if count > len(self._workers):
-            self._workers += self._start(count - len(self._workers))
+            self._check_importable(count)
+            self._workers.grow(count)
         return new.astype(np.int64) % count
 
-    def _start(self, count: int) -> list:
+    def _check_importable(self, count: int) -> None:
         if "__main__" in {_module(self._make), _module(self._apply)}:
             raise ValueError(f"host_workers: {count} worker processes need the task's make and apply functions "
                              "in a module that they can import, not in the main script; use 0")
@@ -238,20 +309,6 @@ class EnvPool:
         except Exception as e:
             raise ValueError(f"host_workers: {count} worker processes need the task's make and apply functions "
                              f"to pickle (module-level functions); they do not ({e}); use 0") from e
-        ctx = multiprocessing.get_context("forkserver")  # a fork of this multi-threaded process could deadlock
-        ctx.set_forkserver_preload([_module(self._make)])  # each worker a fork of one that imported it
-        if not self._workers:  # before multiprocessing's own exit handler, which would wait on them
-            atexit.register(self.close)
-        workers = []
-        with _main_unseen():
-            for _ in range(count):
-                parent, child = ctx.Pipe()
-                process = ctx.Process(target=_serve, args=(child, self._make, self._apply), daemon=True,
-                                      name="fdrl-host-env")
-                process.start()
-                child.close()
-                workers.append((parent, process))
-        return workers
 
     def _spread(self, op: str, handles: np.ndarray, *args) -> tuple:
         """`op` on every handle's environment where it lives; the results in the batch's order."""
@@ -261,41 +318,20 @@ class EnvPool:
         parts = {w: np.flatnonzero(owner == w) for w in np.unique(owner)}
         for w, idx in parts.items():
             if w >= 0:
-                self._workers[w][0].send((op, (handles[idx], *(take(a, idx) for a in args))))
+                self._workers.send(w, op, handles[idx], *(take(a, idx) for a in args))
         results = None
         for w, idx in parts.items():  # this process's own share first, while the workers step theirs
-            part = getattr(self._local, op)(handles[idx], *(take(a, idx) for a in args)) if w < 0 else self._receive(w)
+            part = getattr(self._local, op)(handles[idx], *(take(a, idx) for a in args)) if w < 0 else \
+                self._workers.receive(w)
             if results is None:
                 results = tuple(np.empty((len(handles), *p.shape[1:]), p.dtype) for p in part)
             for out, p in zip(results, part):
                 out[idx] = p
         return results
 
-    def _call(self, w: int, op: str, *args) -> tuple:
-        self._workers[w][0].send((op, args))
-        return self._receive(w)
-
-    def _receive(self, w: int) -> tuple:
-        conn, process = self._workers[w]
-        try:
-            status, value = conn.recv()
-        except EOFError:
-            process.join(1)
-            raise RuntimeError(f"host environment worker {w} ended (exit code {process.exitcode})") from None
-        if status == "error":
-            raise RuntimeError(f"host environment worker {w} failed:\n{value}")
-        return value
-
     def close(self) -> None:
         """Closes every environment and ends the workers; handles start from 0 again."""
         with self._lock:
-            for conn, process in self._workers:
-                try:
-                    conn.send(("close", ()))
-                except OSError:
-                    pass
-                process.join(5)
-                if process.is_alive():
-                    process.kill()
-            self._workers, self._owner = [], np.zeros(0, np.int64)
+            self._workers.close()
+            self._owner = np.zeros(0, np.int64)
             self._local.close()

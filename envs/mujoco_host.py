@@ -7,7 +7,7 @@ termination) runs unchanged in JAX for both; this backend swaps only its physics
 - **One host call per env step for the whole batch.** The pipeline is a pure host call
   (`envs.host_call`: `jax.pure_callback` with `vmap_method="broadcast_all"`, less its re-wrapping of the
   arguments as JAX arrays): under the runs and clients vmaps the host receives every client at once
-  and steps them in native threads (`mujoco.mj_step` releases the GIL).
+  and steps them (`envs.mujoco_physics`: in this thread, in worker processes, or in threads).
 - **Stateless as seen from JAX.** The float64 physics state (time, qpos, qvel, act and the solver's
   warm start: `state_spec()`) travels in the JAX state as its raw bits (uint32, twice its length), so the
   host step is a pure function of (state, action, per-client physics): checkpoints, exact resume, batched
@@ -24,17 +24,14 @@ termination) runs unchanged in JAX for both; this backend swaps only its physics
   `collect` returns the result of exactly its own arguments: a submitted step of other arguments (never
   collected, e.g. after an error) is dropped and the step computed then.
 - **Per-client physics** are per-slot copies of the model whose masses, inertias and frictions are the
-  nominal ones times the client's scales, as `envs.mujoco.scaled_system` scales MJX's model.
+  nominal ones times the client's scales, as `envs.mujoco.scaled_system` scales MJX's model
+  (`envs.mujoco_physics.HostPhysics`).
 """
 from __future__ import annotations
 
-import collections
 import contextlib
 import copy
 import functools
-import os
-import threading
-from concurrent.futures import ThreadPoolExecutor
 
 import jax
 import jax.numpy as jnp
@@ -43,6 +40,7 @@ from flax import struct
 
 from envs.brax_envs import brax_env, mujoco_warnings_logged
 from envs.host_call import host_call
+from envs.mujoco_physics import HostPhysics, state_spec
 
 # Brax's model file of each task (brax/envs/assets), loaded as Brax loads it (bodies without joints fused)
 MODEL_FILES = {"halfcheetah": "half_cheetah.xml", "hopper": "hopper.xml", "walker2d": "walker2d.xml",
@@ -52,15 +50,6 @@ _PER_BODY = 13  # 3 + 4 + 3 + 3 sensor values per body
 # Brax's solver settings live in its System's options, not in its MuJoCo model: they are copied over
 _OPTIONS = ("timestep", "impratio", "tolerance", "ls_tolerance", "integrator", "cone", "jacobian", "solver",
             "iterations", "ls_iterations", "disableflags", "enableflags")
-# below this many clients the calling thread steps them all: a pool's hand-off (tens of µs) would be a large
-# share of a step of a few clients
-THREADED_FROM = 16
-
-
-def state_spec():
-    import mujoco
-
-    return mujoco.mjtState.mjSTATE_FULLPHYSICS | mujoco.mjtState.mjSTATE_WARMSTART
 
 
 @functools.cache
@@ -84,117 +73,6 @@ def host_model(name: str):
         value = np.asarray(getattr(brax_sys.opt, field))
         setattr(model.opt, field, type(getattr(model.opt, field))(value.item()))
     return model
-
-
-class HostPhysics:
-    """Batches of one task's physics on the host: slot i (a client of the flattened batch) has its own
-    MjData, and its own MjModel once its physics differ from nominal. Calls are serialised by a lock:
-    each sets every slot's state first, so results depend only on the arguments."""
-
-    def __init__(self, model, n_frames: int, threads: int | None = None):
-        import mujoco
-
-        self.model, self.n_frames = model, n_frames
-        self.nstate = mujoco.mj_stateSize(model, state_spec())
-        self._slots: list[tuple[object, object]] = []
-        self._scales = np.zeros((0, 2))
-        self._threads = threads or min(os.cpu_count() or 1, 16)
-        self._pool: ThreadPoolExecutor | None = None
-        self._lock = threading.Lock()
-        self._ahead: ThreadPoolExecutor | None = None  # steps submitted ahead of their collection
-        self._pending: collections.deque = collections.deque()  # (arguments, future) in submission order
-        self.recomputed = 0  # collections that found no submitted step of their arguments
-
-    def _prepare(self, mass: np.ndarray, friction: np.ndarray) -> None:
-        import mujoco
-
-        n = len(mass)
-        while len(self._slots) < n:
-            self._slots.append((self.model, mujoco.MjData(self.model)))
-            self._scales = np.concatenate([self._scales, np.ones((1, 2))])
-        scales = np.stack([mass, friction], axis=1).astype(np.float64)
-        for i in np.flatnonzero(np.any(scales != self._scales[:n], axis=1)):
-            model, data = self._slots[i]
-            if model is self.model:
-                model = copy.copy(self.model)
-            model.body_mass[:] = self.model.body_mass * scales[i, 0]
-            model.body_inertia[:] = self.model.body_inertia * scales[i, 0]
-            model.geom_friction[:] = self.model.geom_friction * scales[i, 1]
-            self._slots[i] = (model, data)
-        self._scales[:n] = scales
-
-    def _each(self, n: int, work) -> None:
-        if n < THREADED_FROM or self._threads == 1:
-            work(0, n)
-            return
-        if self._pool is None:
-            self._pool = ThreadPoolExecutor(self._threads, thread_name_prefix="mujoco")
-        bounds = np.linspace(0, n, min(self._threads, n) + 1).astype(int)
-        list(self._pool.map(work, bounds[:-1], bounds[1:]))
-
-    def step(self, bits, ctrl, mass, friction):
-        """(state bits, ctrl, mass scale, friction scale), each with one leading batch axis ->
-        (state bits, qpos, qvel, sensors) after `n_frames` steps with ctrl held."""
-        state = np.ascontiguousarray(bits).view(np.float64)
-        return self._call(mass, friction, state, np.asarray(ctrl, np.float64))
-
-    def submit(self, bits, ctrl, mass, friction):
-        """Starts `step` of these arguments in a thread of its own and returns at once: ones, one per
-        slot (the ticket that the program's later computations read, which orders them after this)."""
-        args = tuple(np.array(a) for a in (bits, ctrl, mass, friction))  # XLA's buffers live for the call only
-        if self._ahead is None:
-            self._ahead = ThreadPoolExecutor(1, thread_name_prefix="mujoco-ahead")
-        self._pending.append((args, self._ahead.submit(self.step, *args)))
-        return (np.ones(len(args[0]), np.float32),)
-
-    def collect(self, bits, ctrl, ticket, after, mass, friction):
-        """`step(bits, ctrl, mass, friction)`: the submitted step's result, else (no submitted step of these
-        arguments) computed now. `ticket` and `after` only order the call in the program."""
-        del ticket, after
-        args = (bits, ctrl, mass, friction)
-        while self._pending:
-            submitted, future = self._pending.popleft()
-            result = future.result()
-            if all(np.array_equal(a, b) for a, b in zip(submitted, args)):
-                return result
-        self.recomputed += 1
-        return self.step(*args)
-
-    def reset(self, qpos, qvel, mass, friction):
-        """A new episode at (qpos, qvel), at rest otherwise (time 0, no activation, no warm start, no
-        control), after a forward pass: Brax's `pipeline_init` on MJX."""
-        n, (nq, nv) = len(qpos), (self.model.nq, self.model.nv)
-        state = np.zeros((n, self.nstate))
-        state[:, 1:1 + nq], state[:, 1 + nq:1 + nq + nv] = qpos, qvel  # the spec's order: time, qpos, qvel, ...
-        return self._call(mass, friction, state, None)
-
-    def _call(self, mass, friction, state, ctrl):
-        """Steps (ctrl given) or forwards (ctrl None) every slot from `state`."""
-        import mujoco
-
-        n, spec = len(state), state_spec()
-        out = np.empty_like(state)
-        sensors = np.empty((n, self.model.nsensordata))
-        qpos, qvel = np.empty((n, self.model.nq), np.float32), np.empty((n, self.model.nv), np.float32)
-
-        def work(lo, hi):
-            for i in range(lo, hi):
-                model, data = self._slots[i]
-                mujoco.mj_setState(model, data, state[i], spec)
-                if ctrl is None:
-                    data.ctrl[:] = 0.0
-                    mujoco.mj_normalizeQuat(model, data.qpos)  # as MJX's forward pass does in place
-                    mujoco.mj_forward(model, data)
-                else:
-                    data.ctrl[:] = ctrl[i]
-                    mujoco.mj_step(model, data, self.n_frames)
-                mujoco.mj_getState(model, data, out[i], spec)
-                sensors[i], qpos[i], qvel[i] = data.sensordata, data.qpos, data.qvel
-
-        with self._lock:
-            self._prepare(np.asarray(mass).reshape(n), np.asarray(friction).reshape(n))
-            self._each(n, work)
-        return out.view(np.uint32), qpos, qvel, sensors.astype(np.float32)
 
 
 @struct.dataclass

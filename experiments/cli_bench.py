@@ -13,9 +13,9 @@ from experiments import flag_types as ft
 
 def add_host_workers(p: argparse.ArgumentParser) -> None:
     p.add_argument("--host-workers", type=ft.workers, default="auto", metavar="N",
-                   help="worker processes stepping the host tasks' environments (Box2D, gym:<id>): 0 steps them "
-                   "in this process, the same results either way (default: auto, workers for 16 or more "
-                   "environments a step where cores are spare)")
+                   help="worker processes stepping the host tasks' environments (Box2D, gym:<id>) and MuJoCo C's "
+                   "physics (--env.backend mujoco): 0 steps them in this process, the same results either way "
+                   "(default: auto, workers for 16 or more environments a step where cores are spare)")
 
 
 def add_bench(sub) -> None:

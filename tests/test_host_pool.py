@@ -48,11 +48,11 @@ def test_workers_step_each_environment_to_the_same_bits_as_this_process():
         assert handles.tolist() == [5, 6, 7] and spread.workers == 2
         # released environments are closed where they live, once: worker 1 holds 1, 3, 5, 7; worker 0 the rest
         spread.release([1, 3, 6, 3, 42, -1])
-        assert spread.open_count() == 5 and spread._call(1, "count")[0].tolist() == [2]
+        assert spread.open_count() == 5 and spread._workers.call(1, "count")[0].tolist() == [2]
         with pytest.raises(RuntimeError, match="KeyError: 3"):
             spread.step([3], np.zeros((1, 2), np.float32), [False], [0], params)
     finally:
-        processes = [p for _, p in spread._workers]
+        processes = spread._workers.processes
         spread.close()
     assert not any(p.is_alive() for p in processes)
 

@@ -9,7 +9,9 @@ import pytest
 
 import envs
 from envs.mujoco import HOST_UP_TO, SPECS, brax_env, default_backend, make_mujoco_task
+from envs.host_pool import host_workers
 from envs.mujoco_host import host_env, host_model
+from envs.mujoco_physics import THREADED_FROM, HostPhysics
 from experiments.cli import main, run_config
 from experiments.cells import Cell, Interrupted, RunError
 from experiments.runner import run_group
@@ -58,6 +60,36 @@ def test_both_backends_step_the_same_trajectory_with_per_client_physics(name):
     np.testing.assert_array_equal(done_b, done_a)
     assert obs_a.shape == (ROLLOUT_STEPS, 3, SPECS[name][1])
 
+
+def test_worker_processes_step_the_same_bits_as_this_process():
+    physics = HostPhysics(host_model("hopper"), 4)
+    n = THREADED_FROM + 3  # shares of 6, 7 and 6 slots over three workers
+    qpos = np.tile(physics.model.qpos0, (n, 1)) + np.linspace(0, 0.01, n)[:, None]
+    mass, friction = np.linspace(0.7, 1.3, n), np.linspace(1.2, 0.8, n)  # every slot's own physics
+    ctrl = np.linspace(-1, 1, 3 * n, dtype=np.float32).reshape(n, 3)
+
+    def episode():
+        start = physics.reset(qpos, np.zeros((n, physics.model.nv)), mass, friction)
+        steps = [physics.step(start[0], ctrl, mass, friction)]
+        steps.append(physics.step(steps[-1][0], -ctrl, mass, friction))
+        return [a for result in (start, *steps) for a in result]
+
+    try:
+        with host_workers(0):
+            here = episode()
+        assert physics.workers == 0
+        with host_workers(3):
+            there = episode()
+            assert physics.workers == 3
+            small = physics.step(here[4][:5], -ctrl[:5], mass[:5], friction[:5])  # too few slots for workers
+        for a, b in zip(here, there, strict=True):
+            assert a.dtype == b.dtype
+            np.testing.assert_array_equal(a, b)
+        for a, b in zip(small, (x[:5] for x in here[8:])):
+            np.testing.assert_array_equal(a, b)
+    finally:
+        physics.close()
+    assert physics.workers == 0
 
 def test_host_step_is_a_pure_function_of_state_action_and_physics():
     host = host_env("hopper")[1].host
