@@ -1,4 +1,5 @@
-"""Host-side gymnasium environments by handle, stepped in this process or spread over worker processes.
+"""Host-side gymnasium environments by handle, stepped in this process or spread over worker processes
+(`Workers`, which also step MuJoCo C's physics: `envs.mujoco_physics`).
 
 A host task's environments (Box2D's, or any gymnasium id) are Python objects that JAX cannot hold: the
 program holds an int32 handle per environment and, at every env step, hands the host the whole batch of
