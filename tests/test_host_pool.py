@@ -9,6 +9,7 @@ import pytest
 from envs import host_pool
 from envs.host import LUNAR_NOMINAL, _apply_lunar, make_lunar_lander
 from envs.host_pool import EnvPool, set_host_workers
+from envs.shared_arrays import SharedArrays
 
 
 @pytest.fixture(autouse=True)
@@ -99,6 +100,7 @@ SCRIPT = """
 import numpy as np
 from envs.host import LUNAR_NOMINAL, _apply_lunar, make_lunar_lander
 from envs.host_pool import EnvPool, set_host_workers
+from envs.shared_arrays import SharedArrays
 set_host_workers(2)
 pool = EnvPool(make_lunar_lander, _apply_lunar)
 handles, _ = pool.open(np.full(4, -1), np.arange(4), {k: np.full(4, v) for k, v in LUNAR_NOMINAL.items()})
@@ -128,3 +130,24 @@ def test_auto_takes_workers_only_for_large_batches_on_machines_with_cores_to_spa
     monkeypatch.setattr(host_pool.os, "cpu_count", lambda: 2)
     assert host_pool.worker_count("auto", 500) == 0
     assert host_pool.worker_count(3, 1) == 3 and host_pool.worker_count(0, 500) == 0
+
+
+def test_shared_arrays_are_one_block_that_others_attach_by_name_and_its_maker_frees():
+    specs = (("a", (3,), "f8"), ("b", (2, 5), "u4"), ("empty", (0, 4), "f4"), ("c", (1,), "f4"))
+    made = SharedArrays(specs)
+    try:
+        made.arrays["a"][:] = [1.5, 2.5, 3.5]
+        made.arrays["b"][:] = np.arange(10).reshape(2, 5)
+        seen = SharedArrays(specs, made.name)
+        np.testing.assert_array_equal(seen.arrays["a"], [1.5, 2.5, 3.5])
+        seen.arrays["b"][1, 4] = 99
+        seen.arrays["c"][0] = -1
+        seen.close()  # an attached block stays the maker's
+        assert made.arrays["b"][1, 4] == 99 and made.arrays["c"][0] == -1
+        np.testing.assert_array_equal(made.arrays["b"].ravel()[:9], np.arange(9))  # no array overlaps another
+        assert {k: (a.shape, a.dtype.str[1:]) for k, a in made.arrays.items()} == {k: (s, d) for k, s, d in specs}
+        name = made.name
+    finally:
+        made.close()
+    with pytest.raises(FileNotFoundError):
+        SharedArrays(specs, name)
