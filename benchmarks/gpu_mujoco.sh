@@ -14,9 +14,10 @@
 #   hostcall TASK... Ours+QAvg at K = 5, 1 and 5 seeds, through jax.pure_callback (FDRL_PURE_CALLBACK=1), the
 #                    pipeline's host call, and that with `--update-order sample-first` (the physics beside
 #                    the update), alternated ALTERNATIONS times, default 3
-#   workers TASK...  Ours+QAvg at 5 x 5 seeds and K = 500 on MuJoCo C with the physics in worker processes
-#                    (--host-workers auto, the default) and in a pool of threads (0), alternated ALTERNATIONS
-#                    times, default 1
+#   workers TASK...  Ours+QAvg at 5 x 5 seeds and K = 500 on MuJoCo C with the physics in a pool of threads
+#                    (--host-workers 0) and in worker processes (auto, the default) polling SPIN_US
+#                    microseconds for their next message before they sleep, for each of SPINS (a space list,
+#                    default "0"; FDRL_WORKER_SPIN_US), alternated ALTERNATIONS times, default 1
 # Each step has its own limit (timeout's SIGTERM lets a run finish its round and checkpoint). SMALL=1 shrinks
 # every size, to check the script on a CPU.
 set -uo pipefail
@@ -95,12 +96,17 @@ case $part in
   workers)
     for task in "$@"; do
       for ((i = 1; i <= ${ALTERNATIONS:-1}; i++)); do
-        for w in 0 auto; do
-          bench "$task-workers$w-$i" "${LIMIT_SMALL:-240}" "$task" "$k1" "$seeds" --backend mujoco --host-workers $w
-          bench "$task-large-workers$w-$i" "${LIMIT_LARGE:-120}" "$task" "$k2" 1 --backend mujoco --host-workers $w
+        for variant in 0:0 $(printf "auto:%s " ${SPINS:-0}); do
+          w=${variant%%:*} spin=${variant#*:}
+          export FDRL_WORKER_SPIN_US=$spin
+          bench "$task-workers$w-spin$spin-$i" "${LIMIT_SMALL:-240}" "$task" "$k1" "$seeds" --backend mujoco \
+            --host-workers "$w"
+          bench "$task-large-workers$w-spin$spin-$i" "${LIMIT_LARGE:-120}" "$task" "$k2" 1 --backend mujoco \
+            --host-workers "$w"
         done
       done
     done
+    unset FDRL_WORKER_SPIN_US
     ;;
   profile)
     for task in "$@"; do

@@ -24,6 +24,7 @@ import pickle
 import signal
 import sys
 import threading
+import time
 import traceback
 from typing import Any, Callable, Mapping
 
@@ -33,6 +34,10 @@ AUTO_FROM = 16  # environments in one call from which "auto" starts workers
 AUTO_PER_WORKER = 4  # and about this many environments per worker, at most one worker per spare core
 MAX_AUTO_WORKERS = 16
 MAX_WORKERS = 256  # a count above it is a typo, not a machine
+# how long (µs) a worker, and the process waiting for its reply, poll for the next message before they
+# sleep: a sleeping core's wake-up can cost more than a step of a few environments. Off (0) unless set,
+# until timed on the machines it is for (benchmarks/gpu_mujoco.sh workers, SPINS)
+SPIN_US = float(os.environ.get("FDRL_WORKER_SPIN_US", "0") or 0)
 _setting: int | str = "auto"
 
 
@@ -151,7 +156,15 @@ def _main_unseen():
         main.__dict__.update(saved)
 
 
-def _serve(conn, factory) -> None:
+def _await(conn, spin_s: float) -> None:
+    """Polls `conn` for up to `spin_s` seconds, until a message is there to read."""
+    if spin_s > 0:
+        deadline = time.perf_counter() + spin_s
+        while not conn.poll(0) and time.perf_counter() < deadline:
+            pass
+
+
+def _serve(conn, factory, spin_s: float = 0.0) -> None:
     """A worker's loop: (operation, arguments) in, the results of that method of `factory()`'s object (or
     the error's traceback) out. Ctrl-C and SIGTERM reach the whole process group: the run's process
     finishes its chunk on them, so its workers keep serving it, and end when it closes them or is gone."""
@@ -159,6 +172,7 @@ def _serve(conn, factory) -> None:
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     served = factory()
     while True:
+        _await(conn, spin_s)
         try:
             op, args = conn.recv()
         except EOFError:  # the pool's process is gone
@@ -178,6 +192,7 @@ class Workers:
 
     def __init__(self, factory: Callable[[], Any], preload: str | None, name: str):
         self._factory, self._preload, self._name = factory, preload, name
+        self._spin_s = SPIN_US * 1e-6
         self._running: list = []  # (connection, process) each
 
     def __len__(self) -> int:
@@ -199,7 +214,7 @@ class Workers:
         with _main_unseen():
             while len(self._running) < count:
                 parent, child = ctx.Pipe()
-                process = ctx.Process(target=_serve, args=(child, self._factory), daemon=True,
+                process = ctx.Process(target=_serve, args=(child, self._factory, self._spin_s), daemon=True,
                                       name="fdrl-" + self._name.replace(" ", "-"))
                 process.start()
                 child.close()
@@ -210,6 +225,7 @@ class Workers:
 
     def receive(self, w: int):
         conn, process = self._running[w]
+        _await(conn, self._spin_s)
         try:
             status, value = conn.recv()
         except EOFError:

@@ -9,6 +9,7 @@ import pytest
 
 import envs
 from envs.mujoco import HOST_UP_TO, SPECS, brax_env, default_backend, make_mujoco_task
+from envs import host_pool
 from envs.host_pool import host_workers
 from envs.mujoco_host import host_env, host_model
 from envs.mujoco_physics import THREADED_FROM, HostPhysics
@@ -61,7 +62,9 @@ def test_both_backends_step_the_same_trajectory_with_per_client_physics(name):
     assert obs_a.shape == (ROLLOUT_STEPS, 3, SPECS[name][1])
 
 
-def test_worker_processes_step_the_same_bits_as_this_process():
+@pytest.mark.parametrize("spin_us", [0, 2000])  # workers that sleep between messages, or poll for them
+def test_worker_processes_step_the_same_bits_as_this_process(monkeypatch, spin_us):
+    monkeypatch.setattr(host_pool, "SPIN_US", spin_us)
     physics = HostPhysics(host_model("hopper"), 4)
     n = THREADED_FROM + 3  # shares of 6, 7 and 6 slots over three workers
     qpos = np.tile(physics.model.qpos0, (n, 1)) + np.linspace(0, 0.01, n)[:, None]
