@@ -15,9 +15,9 @@
 #                    pipeline's host call, and that with `--update-order sample-first` (the physics beside
 #                    the update), alternated ALTERNATIONS times, default 3
 #   workers TASK...  Ours+QAvg at 5 x 5 seeds and K = 500 on MuJoCo C with the physics in a pool of threads
-#                    (--host-workers 0) and in worker processes (auto, the default) polling SPIN_US
-#                    microseconds for their next message before they sleep, for each of SPINS (a space list,
-#                    default "0"; FDRL_WORKER_SPIN_US), alternated ALTERNATIONS times, default 1
+#                    (--host-workers 0) and in worker processes: each of COUNTS (a space list, default
+#                    "auto") polling for their next message before they sleep for each of SPINS microseconds
+#                    (a space list, default "0"; FDRL_WORKER_SPIN_US), alternated ALTERNATIONS times, default 1
 # Each step has its own limit (timeout's SIGTERM lets a run finish its round and checkpoint). SMALL=1 shrinks
 # every size, to check the script on a CPU.
 set -uo pipefail
@@ -96,7 +96,7 @@ case $part in
   workers)
     for task in "$@"; do
       for ((i = 1; i <= ${ALTERNATIONS:-1}; i++)); do
-        for variant in 0:0 $(printf "auto:%s " ${SPINS:-0}); do
+        for variant in 0:0 $(for c in ${COUNTS:-auto}; do printf "$c:%s " ${SPINS:-0}; done); do
           w=${variant%%:*} spin=${variant#*:}
           export FDRL_WORKER_SPIN_US=$spin
           bench "$task-workers$w-spin$spin-$i" "${LIMIT_SMALL:-240}" "$task" "$k1" "$seeds" --backend mujoco \
