@@ -162,10 +162,9 @@ def profile(task: str, clients: int, steps: int, repeats: int, trace: Path | Non
     row["callback_packed_ms"] = callback_packed_ms(many, env.action_size, clients, steps, repeats)
     row["physics_ms"] = physics_ms(many, clients, steps, repeats)
     row["physics_workers"] = many.workers
-    with host_workers(0):
+    with host_workers(0):  # this process alone: one thread, and from THREADED_FROM slots pools of threads
         row["physics_1_thread_ms"] = physics_ms(one, clients, steps, repeats)
-    if clients >= THREADED_FROM:  # the same without worker processes: the pool of threads
-        with host_workers(0):
+        if clients >= THREADED_FROM:
             row["env_threads_ms"] = env_ms(task, clients, steps, repeats)
             row["physics_threads_ms"] = {t: physics_ms(HostPhysics(host_model(task), env._n_frames, t), clients,
                                                        steps, repeats) for t in (2, 4, 8, many.threads)}

@@ -8,9 +8,8 @@ arguments, wherever the slot is stepped:
   a step of a few slots;
 - from there, in worker processes where the host-workers setting gives the batch any (`--host-workers`,
   `envs.host_pool.worker_count`; "auto" starts them on a machine with cores to spare), each stepping a
-  contiguous share of the slots in an interpreter of its own;
-  The batch's inputs and outputs pass through one block of shared memory (`envs.shared_arrays`), each
-  worker told only its share's bounds;
+  contiguous share of the slots in an interpreter of its own. The batch's inputs and outputs pass
+  through one block of shared memory (`envs.shared_arrays`), each worker told only its share's bounds;
 - else in a pool of threads. `mj_step` releases the GIL, but each thread takes it back for its Python
   between the MuJoCo calls, and with many threads every taking-back waits behind the others: on a
   16-core host the pool stays far above MuJoCo's own C threads at hundreds of slots (BENCHMARKS.md,
