@@ -62,6 +62,19 @@ def host_workers(workers: int | str):
         set_host_workers(before)
 
 
+class WorkerFailure(RuntimeError):
+    """A worker process ended or failed; the message's first line names it and what happened."""
+
+
+def worker_failure(err: Exception) -> str | None:
+    """The first line of the WorkerFailure behind `err` (itself, or XLA's error for a host call that
+    raised one, whose text holds the traceback), or None where there is none."""
+    if isinstance(err, WorkerFailure):
+        return str(err).splitlines()[0]
+    marker = f"{WorkerFailure.__name__}: "
+    return next((line.split(marker, 1)[1] for line in str(err).splitlines() if marker in line), None)
+
+
 def workers_for(n: int) -> int:
     """The worker processes that the setting now gives a batch of `n` environments."""
     return worker_count(_setting, n)
@@ -221,19 +234,26 @@ class Workers:
                 self._running.append((parent, process))
 
     def send(self, w: int, op: str, *args) -> None:
-        self._running[w][0].send((op, args))
+        try:
+            self._running[w][0].send((op, args))
+        except OSError:  # its end of the pipe is closed
+            raise self._ended(w) from None
 
     def receive(self, w: int):
         conn, process = self._running[w]
         _await(conn, self._spin_s)
         try:
             status, value = conn.recv()
-        except EOFError:
-            process.join(1)
-            raise RuntimeError(f"{self._name} worker {w} ended (exit code {process.exitcode})") from None
+        except (EOFError, OSError):
+            raise self._ended(w) from None
         if status == "error":
-            raise RuntimeError(f"{self._name} worker {w} failed:\n{value}")
+            raise WorkerFailure(f"{self._name} worker {w} failed: {value.strip().splitlines()[-1]}\n{value}")
         return value
+
+    def _ended(self, w: int) -> WorkerFailure:
+        process = self._running[w][1]
+        process.join(1)
+        return WorkerFailure(f"{self._name} worker {w} ended (exit code {process.exitcode})")
 
     def call(self, w: int, op: str, *args):
         self.send(w, op, *args)

@@ -22,6 +22,7 @@ from jax.experimental import multihost_utils
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
+from envs.host_pool import worker_failure
 from fdrl_jax import sharding
 from fdrl_jax.config import Config, local_steps
 from experiments.cells import Cell, Interrupted, RunError, check_controls, stop_requests
@@ -218,7 +219,7 @@ def _one_chunk(s: _Session, chunk_start: int, n: int, chunk_rounds: int,
                            f"in metrics.jsonl ({s.kept('checkpoint')}); free the device or run fewer "
                            "seeds or clients at once")
     try:
-        with on_out_of_memory(oom):
+        with on_out_of_memory(oom), on_worker_failure(s, chunk_start):
             out = s.compiled(s.state, chunk_start)
             metrics = jax.tree.map(np.asarray, out[1])  # synchronises with the device
         if on_chunk is not None:
@@ -232,6 +233,19 @@ def _one_chunk(s: _Session, chunk_start: int, n: int, chunk_rounds: int,
         s.steady_s, s.steady_rounds = s.steady_s + time.perf_counter() - t0, s.steady_rounds + chunk_rounds
     _record(s, metrics, chunk_start, n)
     return interrupted
+
+
+@contextlib.contextmanager
+def on_worker_failure(s: _Session, chunk_start: int):
+    """A RunError naming the host worker that ended or failed in the block, instead of XLA's traceback."""
+    try:
+        yield
+    except jax.errors.JaxRuntimeError as err:
+        why = worker_failure(err)
+        if why is None:
+            raise
+        raise RunError(f"{s.names}: {why} in round {chunk_start + 1}; the rounds before it are in "
+                       f"metrics.jsonl ({s.kept('checkpoint')})", code=3) from None
 
 
 def _record(s: _Session, metrics: dict, chunk_start: int, n: int) -> None:

@@ -8,7 +8,7 @@ import pytest
 
 from envs import host_pool
 from envs.host import LUNAR_NOMINAL, _apply_lunar, make_lunar_lander
-from envs.host_pool import EnvPool, set_host_workers
+from envs.host_pool import EnvPool, WorkerFailure, set_host_workers, worker_failure
 from envs.shared_arrays import SharedArrays
 
 
@@ -52,6 +52,9 @@ def test_workers_step_each_environment_to_the_same_bits_as_this_process():
         assert spread.open_count() == 5 and spread._workers.call(1, "count")[0].tolist() == [2]
         with pytest.raises(RuntimeError, match="KeyError: 3"):
             spread.step([3], np.zeros((1, 2), np.float32), [False], [0], params)
+        spread._workers.processes[0].kill()  # as the kernel's OOM killer would
+        with pytest.raises(WorkerFailure, match=r"^host environment worker 0 ended \(exit code -9\)$"):
+            spread.step([0, 2], np.zeros((2, 2), np.float32), [False] * 2, [0] * 2, params)
     finally:
         processes = spread._workers.processes
         spread.close()
@@ -84,8 +87,11 @@ def test_a_workers_failure_is_raised_here_with_its_traceback_and_an_unpicklable_
     pool = EnvPool(_crashing, _nothing)
     try:
         pool.open(np.full(2, -1), np.arange(2), {})
-        with pytest.raises(RuntimeError, match=r"(?s)host environment worker 0 failed:.*the physics blew up"):
+        with pytest.raises(WorkerFailure) as failed:
             pool.step(np.arange(2), np.zeros((2, 1)), np.zeros(2, bool), np.arange(2), {})
+        # its first line says what; the worker's traceback follows
+        assert worker_failure(failed.value) == "host environment worker 0 failed: FloatingPointError: the physics blew up"
+        assert "in step" in str(failed.value) and "raise FloatingPointError" in str(failed.value)
     finally:
         pool.close()
     with pytest.raises(ValueError, match="host_workers: 1 worker processes need the task's make and apply"):
@@ -99,7 +105,7 @@ def test_a_workers_failure_is_raised_here_with_its_traceback_and_an_unpicklable_
 SCRIPT = """
 import numpy as np
 from envs.host import LUNAR_NOMINAL, _apply_lunar, make_lunar_lander
-from envs.host_pool import EnvPool, set_host_workers
+from envs.host_pool import EnvPool, WorkerFailure, set_host_workers, worker_failure
 from envs.shared_arrays import SharedArrays
 set_host_workers(2)
 pool = EnvPool(make_lunar_lander, _apply_lunar)

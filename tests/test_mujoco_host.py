@@ -171,6 +171,24 @@ def test_a_hopper_run_on_mujoco_c_resumes_exactly(tmp_path, monkeypatch):
     assert rows("cut") == rows("full") and len(rows("full").splitlines()) == 2
 
 
+def test_a_host_worker_that_ends_stops_the_run_with_one_line_and_keeps_its_rounds(tmp_path, monkeypatch, capsys):
+    short_episodes(monkeypatch, "hopper")
+    host, metrics = host_env("hopper")[1].host, tmp_path / "r" / "metrics.jsonl"
+
+    def compute(*args):
+        if metrics.exists() and metrics.read_text():  # the second round's first step
+            raise host_pool.WorkerFailure("MuJoCo physics worker 1 ended (exit code -9)")
+        return HostPhysics.compute(host, *args)
+
+    monkeypatch.setattr(host, "compute", compute)
+    args = ["run", *HOPPER_RUN, "--no-progress", "--out", str(tmp_path), "--name", "r"]
+    assert main(args) == 3
+    err = capsys.readouterr().err
+    assert err.splitlines() == [f"fdrl run: error: r: MuJoCo physics worker 1 ended (exit code -9) in round 2; the "
+                                "rounds before it are in metrics.jsonl (no checkpoint kept)"], err
+    assert len(metrics.read_text().splitlines()) == 1
+
+
 def test_auto_picks_mujoco_c_on_a_cpu_and_by_batch_on_a_gpu_and_mjx_across_processes():
     assert envs.resolve_backend("hopper", "auto", 2048) == "mujoco"  # this CPU
     assert envs.resolve_backend("hopper", "mjx", 5) == "mjx" and envs.resolve_backend("pendulum", "auto") == "mjx"
