@@ -16,18 +16,18 @@ import subprocess
 import sys
 import time
 
-import envs.mujoco_host as mujoco_host
+import envs.mujoco_physics as mujoco_physics
 
 
 def delayed(seconds: float) -> None:
     """MuJoCo C's host step, `seconds` longer."""
-    step = mujoco_host.HostPhysics.step
+    step = mujoco_physics.HostPhysics.step
 
     def slow(self, *args):
         time.sleep(seconds)
         return step(self, *args)
 
-    mujoco_host.HostPhysics.step = slow
+    mujoco_physics.HostPhysics.step = slow
 
 
 def main() -> int:
