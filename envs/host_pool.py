@@ -26,6 +26,7 @@ import sys
 import threading
 import time
 import traceback
+import warnings
 from typing import Any, Callable, Mapping
 
 import numpy as np
@@ -37,7 +38,18 @@ MAX_WORKERS = 256  # a count above it is a typo, not a machine
 # how long (µs) a worker, and the process waiting for its reply, poll for the next message before they
 # sleep: a sleeping core's wake-up can cost more than a step of a few environments. Off (0) unless set,
 # until timed on the machines it is for (benchmarks/gpu_mujoco.sh workers, SPINS)
-SPIN_US = float(os.environ.get("FDRL_WORKER_SPIN_US", "0") or 0)
+def _spin_us(text: str) -> float:
+    try:
+        value = float(text or 0)
+    except ValueError:
+        value = -1.0
+    if not 0 <= value < float("inf"):
+        warnings.warn(f"FDRL_WORKER_SPIN_US: got {text!r}; allowed: microseconds >= 0; polling off", stacklevel=2)
+        return 0.0
+    return value
+
+
+SPIN_US = _spin_us(os.environ.get("FDRL_WORKER_SPIN_US", ""))
 _setting: int | str = "auto"
 
 

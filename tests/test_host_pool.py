@@ -157,3 +157,13 @@ def test_shared_arrays_are_one_block_that_others_attach_by_name_and_its_maker_fr
         made.close()
     with pytest.raises(FileNotFoundError):
         SharedArrays(specs, name)
+
+
+@pytest.mark.parametrize("text, expected", [("", 0.0), ("250", 250.0), ("0.5", 0.5), ("abc", 0.0), ("-3", 0.0),
+                                            ("inf", 0.0), ("nan", 0.0)])
+def test_the_polling_setting_is_microseconds_or_off_with_a_warning(text, expected):
+    if expected == 0.0 and text not in ("", "0"):
+        with pytest.warns(UserWarning, match=f"FDRL_WORKER_SPIN_US: got '{text}'; allowed: microseconds >= 0"):
+            assert host_pool._spin_us(text) == 0.0
+    else:
+        assert host_pool._spin_us(text) == expected
