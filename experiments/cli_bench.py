@@ -116,18 +116,25 @@ def os_error(err: OSError) -> str:
 
 def _bench(prog: str, out: str | None, refused: tuple[type[Exception], ...], measure: Callable[[], Any]) -> int:
     """Run a benchmark: an error of `refused` (a task or peer not available here, ...) is one line and
-    status 2; so are Ctrl-C (130) and a failed write, which say where the rows measured before it are
-    (`out` is rewritten whole after each row, by rename)."""
+    status 2; so are Ctrl-C (130), a failed write and a host worker that ended or failed (3), which say
+    where the rows measured before it are (`out` is rewritten whole after each row, by rename)."""
+    from envs.host_pool import worker_failure
+
+    kept = lambda: f"; the rows measured before it are in {out}" if out and Path(out).exists() else ""
     try:
         measure()
     except refused as err:
         sys.stderr.write(f"{prog}: error: {err}\n")
         return 2
-    except (KeyboardInterrupt, OSError) as err:
-        kept = f"; the rows measured before it are in {out}" if out and Path(out).exists() else ""
-        if isinstance(err, KeyboardInterrupt):
-            sys.stderr.write(f"{prog}: interrupted{kept}\n")
-            return 130
-        sys.stderr.write(f"{prog}: error: {os_error(err)}{kept}\n")
+    except KeyboardInterrupt:
+        sys.stderr.write(f"{prog}: interrupted{kept()}\n")
+        return 130
+    except OSError as err:
+        sys.stderr.write(f"{prog}: error: {os_error(err)}{kept()}\n")
         return 2
+    except Exception as err:  # a host worker that ended or failed: XLA's error holds its line
+        if (why := worker_failure(err)) is None:
+            raise
+        sys.stderr.write(f"{prog}: error: {why}{kept()}\n")
+        return 3
     return 0

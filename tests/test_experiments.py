@@ -420,6 +420,22 @@ def test_ctrl_c_in_bench_keeps_the_rows_measured_and_exits_130(tmp_path, capsys,
     assert [p.name for p in tmp_path.iterdir()] == ["bench.json"]  # no temporary file left beside it
 
 
+def test_a_host_worker_ending_in_bench_is_one_line_and_keeps_the_rows_measured(tmp_path, capsys, monkeypatch):
+    from envs.host_pool import WorkerFailure
+    from experiments import bench
+
+    def ended(*args, **kwargs):
+        raise WorkerFailure("MuJoCo physics worker 2 ended (exit code -9)\nmore about it")
+
+    monkeypatch.setattr(bench, "update_cost", ended)
+    out = tmp_path / "bench.json"
+    assert main(["bench", "--method", "QAvg", "--clients", "2,3", "--steps", "2", "--repeats", "1", "--hidden", "8",
+                 "--batch-size", "4", "--out", str(out)]) == 3
+    assert capsys.readouterr().err == ("fdrl bench: error: MuJoCo physics worker 2 ended (exit code -9); the rows "
+                                       f"measured before it are in {out}\n")
+    assert [r["clients"] for r in json.loads(out.read_text())] == [2]
+
+
 @pytest.mark.slow  # the benchmarks' FLOP model: it compiles every piece of the update
 def test_flop_model_matches_hand_count_and_roofline_bound():
     from experiments.roofline import matmul_flops, roofline, update_cost
