@@ -24,8 +24,9 @@ def _offsets(specs: Specs) -> tuple[list[int], int]:
 
 
 def _attached(name: str) -> shared_memory.SharedMemory:
-    """The block `name`, attached without registering it with the resource tracker: its maker unlinks it,
-    and a worker's registration would be the maker's too (they share one tracker)."""
+    """The block `name`, attached without registering it with the resource tracker: its maker registers
+    and unlinks it, and Python before 3.13 registers an attached block as if the attacher had made it
+    (a warning, or the block freed, when the attacher ends)."""
     if sys.version_info >= (3, 13):
         return shared_memory.SharedMemory(name, track=False)
     register = resource_tracker.register
