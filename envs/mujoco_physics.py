@@ -4,12 +4,13 @@ Slot i (a client of the flattened batch) has its own MjData, and its own MjModel
 from nominal. Every call sets each slot's whole state first, so a result depends only on the call's
 arguments, wherever the slot is stepped:
 
-- below `THREADED_FROM` slots, in the calling thread: a hand-off (tens of µs) would be a large share of
-  a step of a few slots;
-- from there, in worker processes where the host-workers setting gives the batch any (`--host-workers`,
-  `envs.host_pool.worker_count`; "auto" starts them on a machine with cores to spare), each stepping a
-  contiguous share of the slots in an interpreter of its own. The batch's inputs and outputs pass
-  through one block of shared memory (`envs.shared_arrays`), each worker told only its share's bounds;
+- in worker processes where the host-workers setting gives the batch any (`--host-workers N`: N of them
+  for any batch; "auto", the default, from 16 slots on a machine with cores to spare:
+  `envs.host_pool.worker_count`), each stepping a contiguous share of the slots in an interpreter of its
+  own. The batch's inputs and outputs pass through one block of shared memory (`envs.shared_arrays`),
+  each worker told only its share's bounds;
+- else below `THREADED_FROM` slots in the calling thread: a hand-off (tens of µs) would be a large share
+  of a step of a few slots;
 - else in a pool of threads. `mj_step` releases the GIL, but each thread takes it back for its Python
   between the MuJoCo calls, and with many threads every taking-back waits behind the others: on a
   16-core host the pool stays far above MuJoCo's own C threads at hundreds of slots (BENCHMARKS.md,
@@ -123,7 +124,7 @@ class HostPhysics:
         n = len(state)
         mass, friction = np.asarray(mass).reshape(n), np.asarray(friction).reshape(n)
         with self._lock:
-            count = 0 if n < THREADED_FROM else min(host_pool.workers_for(n), n)
+            count = min(host_pool.workers_for(n), n)
             if count == 0:
                 return self.compute(mass, friction, state, ctrl)
             return self._spread(count, mass, friction, state, ctrl)

@@ -84,7 +84,7 @@ def test_worker_processes_step_the_same_bits_as_this_process(monkeypatch, spin_u
         with host_workers(3):
             there = episode()
             assert physics.workers == 3
-            small = physics.step(here[4][:5], -ctrl[:5], mass[:5], friction[:5])  # too few slots for workers
+            small = physics.step(here[4][:5], -ctrl[:5], mass[:5], friction[:5])  # a count serves any batch
         for a, b in zip(here, there, strict=True):
             assert a.dtype == b.dtype
             np.testing.assert_array_equal(a, b)
