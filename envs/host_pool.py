@@ -249,7 +249,7 @@ class Workers:
         try:
             self._running[w][0].send((op, args))
         except OSError:  # its end of the pipe is closed
-            raise self._ended(w) from None
+            raise self._failed(self._ended(w)) from None
 
     def receive(self, w: int):
         conn, process = self._running[w]
@@ -257,15 +257,22 @@ class Workers:
         try:
             status, value = conn.recv()
         except (EOFError, OSError):
-            raise self._ended(w) from None
+            raise self._failed(self._ended(w)) from None
         if status == "error":
-            raise WorkerFailure(f"{self._name} worker {w} failed: {value.strip().splitlines()[-1]}\n{value}")
+            raise self._failed(WorkerFailure(f"{self._name} worker {w} failed: {value.strip().splitlines()[-1]}\n"
+                                             f"{value}"))
         return value
 
     def _ended(self, w: int) -> WorkerFailure:
         process = self._running[w][1]
         process.join(1)
         return WorkerFailure(f"{self._name} worker {w} ended (exit code {process.exitcode})")
+
+    def _failed(self, failure: WorkerFailure) -> WorkerFailure:
+        """`failure`, after ending every worker: the others' replies to the failed call, unread, would be
+        taken for the next call's, and a later call starts new workers."""
+        self.close()
+        return failure
 
     def call(self, w: int, op: str, *args):
         self.send(w, op, *args)

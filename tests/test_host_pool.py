@@ -50,11 +50,16 @@ def test_workers_step_each_environment_to_the_same_bits_as_this_process():
         # released environments are closed where they live, once: worker 1 holds 1, 3, 5, 7; worker 0 the rest
         spread.release([1, 3, 6, 3, 42, -1])
         assert spread.open_count() == 5 and spread._workers.call(1, "count")[0].tolist() == [2]
-        with pytest.raises(RuntimeError, match="KeyError: 3"):
+        with pytest.raises(WorkerFailure, match="KeyError: 3"):
             spread.step([3], np.zeros((1, 2), np.float32), [False], [0], params)
+        assert spread.workers == 0  # a failure ends every worker: their unread replies would be the next call's
+        params = {k: np.full(4, v) for k, v in LUNAR_NOMINAL.items()}
+        handles, _ = spread.open(np.full(4, -1), np.arange(4), params)  # new environments, in new workers
+        assert handles.tolist() == [8, 9, 10, 11] and spread.workers == 2
         spread._workers.processes[0].kill()  # as the kernel's OOM killer would
         with pytest.raises(WorkerFailure, match=r"^host environment worker 0 ended \(exit code -9\)$"):
-            spread.step([0, 2], np.zeros((2, 2), np.float32), [False] * 2, [0] * 2, params)
+            spread.step([8, 10], np.zeros((2, 2), np.float32), [False] * 2, [0] * 2, params)
+        assert spread.workers == 0
     finally:
         processes = spread._workers.processes
         spread.close()

@@ -90,6 +90,14 @@ def test_worker_processes_step_the_same_bits_as_this_process(monkeypatch, spin_u
             np.testing.assert_array_equal(a, b)
         for a, b in zip(small, (x[:5] for x in here[8:])):
             np.testing.assert_array_equal(a, b)
+        with host_workers(3):  # a worker killed: the call fails, the next one starts new workers
+            physics._workers.processes[1].kill()
+            with pytest.raises(host_pool.WorkerFailure, match=r"^MuJoCo physics worker 1 ended \(exit code -9\)$"):
+                physics.step(here[4], -ctrl, mass, friction)
+            again = physics.step(here[4], -ctrl, mass, friction)
+            assert physics.workers == 3
+        for a, b in zip(again, here[8:], strict=True):
+            np.testing.assert_array_equal(a, b)
     finally:
         physics.close()
     assert physics.workers == 0
