@@ -59,6 +59,7 @@ class HostPhysics:
         self._workers = host_pool.Workers(functools.partial(HostPhysics, model, n_frames, 1), __name__,
                                           "MuJoCo physics")
         self._shared: SharedArrays | None = None  # the batch's arrays for the workers (in a worker: attached)
+        atexit.register(self.close)  # the workers ended, then the shared block freed
         self._lock = threading.Lock()
         self._ahead: ThreadPoolExecutor | None = None  # steps submitted ahead of their collection
         self._pending: collections.deque = collections.deque()  # (arguments, future) in submission order
@@ -149,8 +150,6 @@ class HostPhysics:
         if self._shared is None or len(self._shared.arrays["mass"]) < n:
             if self._shared is not None:
                 self._shared.close()
-            else:  # freed at exit, after the workers (registered later, so ended first)
-                atexit.register(self.close)
             m = self.model
             specs = (("mass", (n,), "f8"), ("friction", (n,), "f8"), ("state", (n, self.nstate), "f8"),
                      ("ctrl", (n, m.nu), "f8"), ("out", (n, 2 * self.nstate), "u4"), ("qpos", (n, m.nq), "f4"),
