@@ -76,8 +76,12 @@ def run_planned_group(group: list[Cell], out_root: str | Path, *, force: bool, r
             _drop_checkpoints(plan.todo)
         session = _start(plan, compiled, group, opened, bool(checkpoint_every or resume), resume, tensorboard,
                          console)
-        _run_chunks(session, checkpoint_every, progress, on_chunk)
-    return _finish(session, group, out_root, time.perf_counter() - t_start, compile_s)
+        stopped = _run_chunks(session, checkpoint_every, progress, on_chunk)
+    summaries = _finish(session, group, out_root, time.perf_counter() - t_start, compile_s)
+    if stopped is not None:  # the run is whole; what was asked to stop is whatever would come after it
+        raise Interrupted(f"stopped in the last round of {session.names}, which is finished and summarised; "
+                          "cells not yet run are not started (continue with --resume)", stopped)
+    return summaries
 
 
 def group_summaries(group: list[Cell], out_root: str | Path, fresh: dict[str, dict]) -> list[dict]:
@@ -184,9 +188,11 @@ def _start(plan: Plan, compiled: Any, group: list[Cell], opened: contextlib.Exit
     return _Session(plan, compiled, state, start, records, checkpoints, open_checkpoints, console, start)
 
 
-def _run_chunks(s: _Session, checkpoint_every: int, progress: bool, on_chunk: Callable[[int], None] | None) -> None:
+def _run_chunks(s: _Session, checkpoint_every: int, progress: bool, on_chunk: Callable[[int], None] | None
+                ) -> int | None:
     """Every chunk from the start: run it, record its rounds, save a checkpoint when due; a stop request
-    (Ctrl-C, SIGTERM) is honoured after the chunk in flight is recorded and saved."""
+    (Ctrl-C, SIGTERM) is honoured after the chunk in flight is recorded and saved. One that came during
+    the last chunk is returned (its signal), for the caller to honour once the run is summarised."""
     config = s.config
     chunk_rounds = min(config.chunk_rounds, config.rounds)
     columns = [TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total} rounds"),
@@ -205,9 +211,16 @@ def _run_chunks(s: _Session, checkpoint_every: int, progress: bool, on_chunk: Ca
             if not progress:
                 s.console.print(f"round {done:4d}/{config.rounds}  return {ret:9.2f}  {speed}")
             _checkpoint(s, done, interrupted, checkpoint_every)
+            if interrupted and done == config.rounds:
+                return _signum(requested)
             if interrupted:
                 raise Interrupted(f"interrupted after round {done}; checkpoint saved, continue with --resume",
-                                  signal.SIGTERM if signal.SIGTERM in requested else signal.SIGINT)
+                                  _signum(requested))
+    return None
+
+
+def _signum(requested: list[int]) -> int:
+    return signal.SIGTERM if signal.SIGTERM in requested else signal.SIGINT
 
 
 def _one_chunk(s: _Session, chunk_start: int, n: int, chunk_rounds: int,

@@ -105,20 +105,23 @@ def final_return(per_round: np.ndarray) -> np.ndarray:
     return per_round[-FINAL_WINDOW:].mean(axis=0)
 
 
-def same_config(recorded: dict, current: dict, defaults: dict | None = None) -> bool:
+def same_config(recorded: dict, current: dict, defaults: dict | None = None,
+                ignore: tuple[str, ...] = ("chunk_rounds",)) -> bool:
     """Whether a run folder's recorded config is `current`: a field that the record lacks (one added to the
     config since the run was made) counts as the same where `current` holds its default, the behaviour of
-    the code that wrote the record. `defaults`: the config's defaults (`Config()`'s) at this level."""
+    the code that wrote the record. `defaults`: the config's defaults (`Config()`'s) at this level.
+    `ignore`: fields of this level that may differ; `chunk_rounds` is how the rounds are cut into calls,
+    not what they compute (a run resumes at any round)."""
     if defaults is None:
         from fdrl_jax.config import Config
 
         defaults = Config().to_dict()
-    for key in set(recorded) | set(current):
+    for key in (set(recorded) | set(current)) - set(ignore):
         if key not in recorded:
             if key not in defaults or current[key] != defaults[key]:
                 return False
         elif isinstance(recorded[key], dict) and isinstance(current.get(key), dict):
-            if not same_config(recorded[key], current[key], defaults.get(key) or {}):
+            if not same_config(recorded[key], current[key], defaults.get(key) or {}, ()):
                 return False
         elif recorded[key] != current.get(key, object()):
             return False
