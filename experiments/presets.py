@@ -12,10 +12,12 @@ import fnmatch
 from pathlib import Path
 
 from experiments.cells import Cell, CellSpec
-from fdrl_jax.config import Config, ConfigError, validate
+from fdrl_jax.config import Config, ConfigError, local_steps, validate
 
 PAPER_CSV = Path(__file__).with_name("paper_results.csv")
 MUJOCO = ("halfcheetah", "hopper", "walker2d", "ant", "humanoid")
+LONG_ROUND = 1000  # local steps from which a table's cell runs one round per jitted call
+WARMUP_SHARE = 10  # a shortened run keeps its whole warm-up while that is at most 1/WARMUP_SHARE of its steps
 GYM = ("cartpole", "pendulum", "bipedalwalkerhardcore", "lunarlander")
 TITLES = {
     1: "Table 1: MuJoCo tasks under observation noise psi in {0, 1, 3}",
@@ -60,12 +62,24 @@ def apply_setting(config: Config, setting: str) -> Config:
 
 
 def scaled(config: Config, scale: float) -> Config:
-    """Rounds and warm-up times `scale` (validated config in, validated config out)."""
+    """Rounds times `scale` (validated config in, validated config out). The warm-up is TD3's own setting,
+    not a share of the budget: it stays whole while it fits in a tenth of the shortened run (MuJoCo's
+    10,000 steps of a 20-round run) and shrinks only past that, never below its share times `scale`
+    (Pendulum's 1,000 of 6,000 steps, which would otherwise fill a run cut to 1,200)."""
     if scale == 1:
         return config
     rounds = max(2, round(config.rounds * scale))
-    warmup = max(1, round(config.td3.warmup_steps * scale))
+    warmup = config.td3.warmup_steps
+    cap = rounds * local_steps(config) // WARMUP_SHARE
+    warmup = max(1, round(warmup * scale), min(warmup, cap))
     return validate(config.replace(rounds=rounds, td3=dataclasses.replace(config.td3, warmup_steps=warmup)))
+
+
+def _one_round_a_call(config: Config) -> Config:
+    """A round per jitted call where a round is long (MuJoCo's 10,000 steps): a stop request (a scheduler's
+    SIGTERM) waits for the call in flight, and progress and checkpoints come per call, while the call's
+    own overhead is nothing beside a round that long."""
+    return config.replace(chunk_rounds=1) if local_steps(config) >= LONG_ROUND else config
 
 
 def cell_name(table: int | None, task: str, label: str, setting: str) -> str:
@@ -95,7 +109,7 @@ def table_cells(table: int, base: Config | None = None, scale: float = 1.0, seed
                     continue
                 config = apply_setting(base.replace(task=task, method=label, seeds=seeds, rounds=None, st=None, am=None),
                                        setting)
-                config = scaled(validate(config), scale)
+                config = _one_round_a_call(scaled(validate(config), scale))
                 spec = CellSpec(table, f"{label} ({setting})" if setting else label, task, setting,
                                 paper.get((table, task, label, setting)), index=len(out))
                 out.append(Cell(name, config, spec))

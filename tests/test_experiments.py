@@ -4,6 +4,7 @@ import dataclasses
 import json
 import os
 import shutil
+import signal
 
 import envs
 import numpy as np
@@ -33,9 +34,26 @@ def _rows(folder):
     return [json.loads(line) for line in (folder / "metrics.jsonl").read_text().splitlines()]
 
 
+# The same configuration run in another shape (runs batched or not, rounds per call) reduces the losses
+# and the update's statistics over its batches in another order, which the tests' CPU code generator
+# (conftest.py) rounds an ulp apart on some CPUs; the trained models are the same bits, and so is what
+# they return.
+def assert_same_rows(got: list[dict], want: list[dict]):
+    """metrics.jsonl rows equal: the returns and the counts bit for bit, the rest to float32 rounding."""
+    assert [sorted(r) for r in got] == [sorted(r) for r in want]
+    for g, w in zip(got, want):
+        for k in g:
+            if k.startswith("eval_return") or k in ("round", "seed") or "bytes" in k:
+                assert g[k] == w[k], (k, g["round"], g["seed"])
+            else:
+                np.testing.assert_allclose(g[k], w[k], rtol=1e-6, err_msg=k)
+
+
 def test_presets_cover_the_papers_tables_with_its_numbers():
     t1 = table_cells(1)
     assert len(t1) == 5 * 3 * 6 and all(c.config.seeds == 5 for c in t1)
+    # a round of 10,000 steps per call (a stop request waits for the call), CartPole's 20 steps ten at once
+    assert {c.config.chunk_rounds for c in t1} == {1} and table_cells(2, only=["cartpole"])[0].config.chunk_rounds == 10
     cell = next(c for c in t1 if c.name == "t1-hopper-ours+afedpg-obs_noise3")
     assert cell.config.env.obs_noise == 3.0 and cell.config.local_steps is None and cell.config.rounds == 100
     assert cell.config.method == "afedpg" and cell.config.st and cell.config.am
@@ -45,6 +63,12 @@ def test_presets_cover_the_papers_tables_with_its_numbers():
     assert [c.spec.paper for c in t4] == [(-302.61, 171.84), (-311.28, 180.6), (-358.58, 182.84)]
     t5 = table_cells(5, scale=0.1, only=["cartpole-sccd-clients15"])
     assert len(t5) == 1 and t5[0].config.clients == 15 and t5[0].config.rounds == 50  # 500 x 0.1
+    # the warm-up stays whole within a tenth of the shortened run, else shrinks with the rounds
+    assert t5[0].config.td3.warmup_steps == 100  # 50 rounds x 20 steps: 1,000 would be all of it
+    cheetah = table_cells(1, scale=0.2, only=["t1-halfcheetah-qavg-obs_noise0"])[0].config
+    assert (cheetah.rounds, cheetah.td3.warmup_steps) == (20, 10_000)  # 10,000 of 200,000 steps
+    assert table_cells(1, scale=0.04, only=["t1-hopper-qavg-obs_noise0"])[0].config.td3.warmup_steps == 4_000
+    assert table_cells(2, scale=0.2, only=["t2-pendulum-sccd"])[0].config.td3.warmup_steps == 200  # 1,000 x 0.2
     assert {len(table_cells(n)) for n in (2, 3)} == {24, 12}
     with pytest.raises(ConfigError, match="only: no cell of table 3 matches 'hopper'"):
         table_cells(3, only=["hopper"])
@@ -160,6 +184,42 @@ def _full_and_cut(config, tmp_path, rounds: int) -> dict:
     return full
 
 
+def test_a_stop_request_in_the_last_round_finishes_the_run_then_stops(tmp_path):
+    """A scheduler's SIGTERM during the last chunk: nothing is left to save for later, so the run is
+    summarised as a finished one, and only then does the stop request end the call."""
+    config = small_config(**TINY)
+    full = run_group([Cell("r", config)], tmp_path / "full", progress=False)[0]
+
+    def terminate(done):
+        if done == config.rounds:
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    with pytest.raises(Interrupted, match=r"stopped in the last round of r, which is finished and summarised") as e:
+        run_group([Cell("r", config)], tmp_path, progress=False, on_chunk=terminate)
+    assert e.value.signum == signal.SIGTERM
+    summary = json.loads((tmp_path / "r" / "summary.json").read_text())
+    assert summary["final_return_seeds"] == full["final_return_seeds"]
+    assert _rows(tmp_path / "r") == _rows(tmp_path / "full" / "r")
+    again = run_group([Cell("r", config)], tmp_path, progress=False, resume=True)[0]  # finished: skipped
+    assert again["final_return_seeds"] == full["final_return_seeds"] and again.get("resumed_at_round") is None
+
+
+def test_a_run_resumes_exactly_in_chunks_of_another_length(tmp_path):
+    """How the rounds are cut into calls is not what they compute: a run cut after round 1 in chunks of
+    one round resumes in chunks of three, to the same numbers."""
+    from experiments.run_folder import same_config
+    from fdrl_jax.config import Config
+
+    config = small_config(**TINY)
+    full = _full_and_cut(config, tmp_path, 1)
+    resumed = run_group([Cell("r", config.replace(chunk_rounds=3))], tmp_path, progress=False, resume=True)[0]
+    assert resumed["resumed_at_round"] == 1 and resumed["final_return_seeds"] == full["final_return_seeds"]
+    assert_same_rows(_rows(tmp_path / "r"), _rows(tmp_path / "full" / "r"))
+    defaults = Config().to_dict()
+    assert same_config({"rounds": 4, "chunk_rounds": 1}, {"rounds": 4, "chunk_rounds": 3}, defaults)
+    assert not same_config({"td3": {"chunk_rounds": 1}}, {"td3": {"chunk_rounds": 3}}, defaults)  # top level only
+
+
 @pytest.mark.filterwarnings("error::pytest.PytestUnraisableExceptionWarning")  # orbax's stray callbacks: none
 def test_damaged_checkpoint_falls_back_to_the_one_before_and_force_removes_old_ones(tmp_path, capsys):
     config = small_config(**TINY)
@@ -255,7 +315,7 @@ def test_grid_batches_noise_levels_skips_finished_cells_and_reports(tmp_path, ca
     meta = json.loads((out / cells[1].name / "config.json").read_text())
     assert meta["batched_with"] == [cells[0].name, cells[1].name]  # two noise levels, one compiled program
     run_group([Cell("alone", cells[0].config)], tmp_path / "alone", progress=False)
-    assert _rows(out / cells[0].name) == _rows(tmp_path / "alone" / "alone")  # batched = alone, bit for bit
+    assert_same_rows(_rows(out / cells[0].name), _rows(tmp_path / "alone" / "alone"))  # batched = alone
     report = (out / "report.md").read_text()
     assert "| QAvg (env.obs_noise=1.0) |" in report and "| ST+QAvg (env.obs_noise=0.0) |" in report
     assert len((out / "report.csv").read_text().splitlines()) == 5
@@ -560,13 +620,7 @@ def test_a_group_too_large_for_the_device_runs_as_programs_that_fit(tmp_path, mo
     monkeypatch.setattr(planning, "memory_budget", lambda devices: None)
     for c in cells[:2]:  # split, the same numbers as alone (TINY's program; batched = alone: the grid test)
         run_group([c], tmp_path / "alone", progress=False)
-        split, alone = _rows(out / c.name), _rows(tmp_path / "alone" / c.name)
-        # Q's diagnostics only to float32 rounding: under the tests' CPU code generator (conftest.py) the
-        # critics' last matmul, batched over 8 runs, rounds a value an ulp from what it gives over 4; the
-        # mean and the maximum of Q keep that ulp, and every other number (the training's too) is the same bits
-        for k in ("q", "q_abs_max"):
-            np.testing.assert_allclose([r.pop(k) for r in split], [r.pop(k) for r in alone], rtol=1e-6, err_msg=k)
-        assert split == alone
+        assert_same_rows(_rows(out / c.name), _rows(tmp_path / "alone" / c.name))
 
     # a cell that cannot fit alone: one line naming it and what to change, exit 2, nothing written
     monkeypatch.setattr(planning, "memory_budget", lambda devices: per_cell // 2)

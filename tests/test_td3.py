@@ -116,6 +116,9 @@ def test_the_first_update_samples_the_transitions_its_order_allows(order):
     k_critic = jax.random.split(k_learn, 5)[2]
     first = jax.tree.map(lambda d: jnp.repeat(d[:1], 8, axis=0), after_warmup.buffer.data)
     alone, _ = jax.jit(lambda a, b, k: update_critic(fns.td3, a, b, k))(after_warmup.agent, first, k_critic)
-    same = jax.tree.map(lambda x, y: bool(jnp.array_equal(x, y)), stepped.agent.critic.params, alone.critic.params)
+    # to float32 rounding: inside the step's program the tests' CPU code generator may order the batch's
+    # reductions otherwise (conftest.py); learning from other transitions moves the weights by ~lr instead
+    same = jax.tree.map(lambda x, y: np.allclose(x, y, rtol=1e-6, atol=1e-9), stepped.agent.critic.params,
+                        alone.critic.params)
     assert all(jax.tree.leaves(same)) == (order == "sample-first")
     assert jnp.array_equal(stepped.buffer.data.obs[1], after_warmup.env.obs)  # step 1's transition stored
