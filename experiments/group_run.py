@@ -22,7 +22,7 @@ from jax.experimental import multihost_utils
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from envs.host_pool import worker_failure
+from envs.host_pool import WorkerFailure, worker_failure
 from fdrl_jax import sharding
 from fdrl_jax.config import Config, local_steps
 from experiments.cells import Cell, Interrupted, RunError, check_controls, stop_requests
@@ -169,7 +169,9 @@ def _start(plan: Plan, compiled: Any, group: list[Cell], opened: contextlib.Exit
         return [opened.enter_context(contextlib.closing(Checkpoints(f.checkpoint_path))) for _, f in plan.todo]
 
     checkpoints = open_checkpoints() if keep_checkpoints else []
-    start, state = initial_state(plan, checkpoints, resume, console)
+    with on_worker_failure(", ".join(c.name for c, _ in plan.todo), "while the round state was made or restored",
+                           "no round ran"):
+        start, state = initial_state(plan, checkpoints, resume, console)
     # a host task's environments are closed when the run ends, however it ends: a process that runs one
     # cell after another (`fdrl table`, a notebook) would otherwise keep every earlier run's open
     opened.callback(plan.program.env.release, plan.program.env.host_handles(state))
@@ -232,7 +234,8 @@ def _one_chunk(s: _Session, chunk_start: int, n: int, chunk_rounds: int,
                            f"in metrics.jsonl ({s.kept('checkpoint')}); free the device or run fewer "
                            "seeds or clients at once")
     try:
-        with on_out_of_memory(oom), on_worker_failure(s, chunk_start):
+        with on_out_of_memory(oom), on_worker_failure(s.names, f"in round {chunk_start + 1}", "the rounds before "
+                                                      f"it are in metrics.jsonl ({s.kept('checkpoint')})"):
             out = s.compiled(s.state, chunk_start)
             metrics = jax.tree.map(np.asarray, out[1])  # synchronises with the device
         if on_chunk is not None:
@@ -249,16 +252,16 @@ def _one_chunk(s: _Session, chunk_start: int, n: int, chunk_rounds: int,
 
 
 @contextlib.contextmanager
-def on_worker_failure(s: _Session, chunk_start: int):
-    """A RunError naming the host worker that ended or failed in the block, instead of XLA's traceback."""
+def on_worker_failure(names: str, where: str, left: str):
+    """A RunError naming the host worker that ended or failed in the block (itself, or inside XLA's error
+    for a host call), `where` it did and what the run `left`, instead of a traceback."""
     try:
         yield
-    except jax.errors.JaxRuntimeError as err:
+    except (jax.errors.JaxRuntimeError, WorkerFailure) as err:
         why = worker_failure(err)
         if why is None:
             raise
-        raise RunError(f"{s.names}: {why} in round {chunk_start + 1}; the rounds before it are in "
-                       f"metrics.jsonl ({s.kept('checkpoint')})", code=3) from None
+        raise RunError(f"{names}: {why} {where}; {left}", code=3) from None
 
 
 def _record(s: _Session, metrics: dict, chunk_start: int, n: int) -> None:

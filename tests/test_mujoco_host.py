@@ -197,6 +197,20 @@ def test_a_host_worker_that_ends_stops_the_run_with_one_line_and_keeps_its_round
     assert len(metrics.read_text().splitlines()) == 1
 
 
+def test_a_host_worker_that_fails_while_the_state_is_made_is_one_line_too(tmp_path, monkeypatch, capsys):
+    from experiments import group_run
+
+    def failed(*args):
+        raise host_pool.WorkerFailure("MuJoCo physics worker 0 failed: MemoryError\nits traceback")
+
+    monkeypatch.setattr(group_run, "initial_state", failed)
+    assert main(["run", *HOPPER_RUN, "--no-progress", "--out", str(tmp_path), "--name", "r"]) == 3
+    assert capsys.readouterr().err.splitlines() == [
+        "fdrl run: error: r: MuJoCo physics worker 0 failed: MemoryError while the round state was made or "
+        "restored; no round ran"]
+    assert not (tmp_path / "r" / "metrics.jsonl").exists()
+
+
 def test_auto_picks_mujoco_c_on_a_cpu_and_by_batch_on_a_gpu_and_mjx_across_processes():
     assert envs.resolve_backend("hopper", "auto", 2048) == "mujoco"  # this CPU
     assert envs.resolve_backend("hopper", "mjx", 5) == "mjx" and envs.resolve_backend("pendulum", "auto") == "mjx"
