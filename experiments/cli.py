@@ -102,7 +102,8 @@ def _add_table(sub) -> None:
     table = sub.add_parser("table", help="run one of the paper's tables (5 seeds a cell, batched where possible)",
                            description="Tables: 1 MuJoCo x psi, 2 Gym tasks, 3 ST/AM ablation, 4 sparsity, 5 clients.")
     table.add_argument("number", type=int, help="1, 2, 3, 4 or 5")
-    table.add_argument("--scale", type=float, default=1.0, help="multiply rounds by this, in (0, 1]; the warm-up shrinks only past a tenth of the run")
+    table.add_argument("--scale", type=float, default=1.0,
+                       help="multiply rounds by this, in (0, 1]; the warm-up shrinks only past a tenth of the run")
     table.add_argument("--only", type=ft.patterns, default=None,
                        help="comma list of cell-name patterns (substring or glob), e.g. pendulum,*ours+sccd*")
     table.add_argument("--seeds", type=ft.positive_int, default=5, help="seeds per cell (default: 5)")
