@@ -9,8 +9,8 @@
 #           the host by gymnasium, each process's environments in HOST_WORKERS worker processes (default
 #           7); a resume replays each environment's episode from its checkpoint (envs/host.py)
 #   mujoco  Table 1 on halfcheetah and hopper, psi 0, 1 and 3 (one program per method and task), 5 seeds,
-#           20 rounds x 10,000 steps (--scale 0.2) on MuJoCo C; one process per method family (QAvg, FRL,
-#           AFedPG, each with its Ours+X)
+#           20 rounds x 10,000 steps (--scale 0.2, which keeps TD3's warm-up of 10,000) on MuJoCo C; one
+#           process per method family (QAvg, FRL, AFedPG, each with its Ours+X)
 #   mujoco-rest  the same on walker2d, ant and humanoid, as far as the GPU time goes
 #   t1 PATTERN...  Table 1's cells matching each PATTERN (`fdrl table --only`), one process per pattern side
 #           by side, on mujoco's schedule: e.g. `t1 t1-halfcheetah-qavg-obs_noise0 t1-halfcheetah-ours+qavg-obs_noise0`
