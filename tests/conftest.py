@@ -13,7 +13,7 @@ largest programs compile in about 0.6 of the time. That code rounds a few values
 programs compute them in different shapes or orders. The slow tier's bit-for-bit comparisons of such
 programs (sample-first against serial, a one-client federation against its client) need XLA's own
 code generator, and the fast tests that compare runs of one configuration in other shapes hold the
-update's diagnostics (Q's statistics, the actor's step norm) to float32 rounding (test_experiments.py).
+losses and the update's diagnostics to float32 rounding, the returns bit for bit (test_experiments.py).
 """
 import os
 import shutil
