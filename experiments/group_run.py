@@ -92,7 +92,7 @@ def group_summaries(group: list[Cell], out_root: str | Path, fresh: dict[str, di
 def _announce(plan: Plan, out_root: str | Path, console: Console) -> None:
     config, seeds = plan.todo[0][0].config, sum(c.config.seeds for c, _ in plan.todo)
     console.print(f"[bold]{config.label}[/] on {config.task}: {config.clients} clients × {seeds} run(s) "
-                  f"({', '.join(c.name for c, _ in plan.todo)}), {config.rounds} rounds × {local_steps(config)} "
+                  f"({plan.names}), {config.rounds} rounds × {local_steps(config)} "
                   f"steps → {out_root}")
 
 
@@ -147,7 +147,7 @@ class _Session:
 
     @property
     def names(self) -> str:
-        return ", ".join(c.name for c, _ in self.plan.todo)
+        return self.plan.names
 
     @property
     def steps_per_round(self) -> int:
@@ -169,8 +169,7 @@ def _start(plan: Plan, compiled: Any, group: list[Cell], opened: contextlib.Exit
         return [opened.enter_context(contextlib.closing(Checkpoints(f.checkpoint_path))) for _, f in plan.todo]
 
     checkpoints = open_checkpoints() if keep_checkpoints else []
-    with on_worker_failure(", ".join(c.name for c, _ in plan.todo), "while the round state was made or restored",
-                           "no round ran"):
+    with on_worker_failure(plan.names, "while the round state was made or restored", "no round ran"):
         start, state = initial_state(plan, checkpoints, resume, console)
     # a host task's environments are closed when the run ends, however it ends: a process that runs one
     # cell after another (`fdrl table`, a notebook) would otherwise keep every earlier run's open

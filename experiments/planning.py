@@ -33,6 +33,11 @@ class Plan(NamedTuple):
     program: Program  # of every run to do, in the order of `todo`'s cells and their seeds
 
     @property
+    def names(self) -> str:
+        """The names of the cells left to run, as errors and messages list them."""
+        return ", ".join(c.name for c, _ in self.todo)
+
+    @property
     def state_bytes(self) -> int:
         """Bytes of the round state, summed over the devices."""
         return tree_bytes(self.program.abstract)
@@ -223,7 +228,7 @@ def check_fits(plan: Plan, compiled) -> None:
     config, n = plan.todo[0][0].config, plan_devices(plan)
     runs = sum(c.config.seeds for c, _ in plan.todo)
     per = "" if n == 1 else f" on each of its {n} devices"
-    raise RunError(f"{', '.join(c.name for c, _ in plan.todo)}: the compiled round needs {need / 1e9:.1f} GB of "
+    raise RunError(f"{plan.names}: the compiled round needs {need / 1e9:.1f} GB of "
                    f"device memory{per} ({plan.state_bytes / n / 1e9:.1f} GB of it round state for {runs} run(s) x "
                    f"{config.clients} clients), more than the {limit / 1e9:.1f} GB a device allows; run fewer "
                    "seeds or clients at once (--seeds, --clients), a smaller --td3.batch-size or "

@@ -34,7 +34,7 @@ def _restore_newest_readable(plan: Plan, checkpoints: list[Checkpoints], seeds: 
 def initial_state(plan: Plan, checkpoints: list[Checkpoints], resume: bool, console: Console) -> tuple[int, Any]:
     """(first round to run, round state): with --resume, the newest round that every cell's checkpoints
     hold and that reads back; else a fresh initial state from round 0."""
-    names = ", ".join(c.name for c, _ in plan.todo)
+    names = plan.names
     if resume and checkpoints and all(ck.latest() is not None for ck in checkpoints):
         common = set.intersection(*(set(ck.manager.all_steps()) for ck in checkpoints))
         if not common:
