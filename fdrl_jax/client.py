@@ -81,19 +81,37 @@ def _record(metrics: dict, values: dict) -> dict:
     return metrics
 
 
-def _reduce_steps(per_step: dict, names: tuple[str, ...] = METRIC_NAMES) -> dict:
-    """Each metric over the steps that recorded it: the mean, or the maximum for `MAX_REDUCED`; with its
-    count of steps (name + "_n")."""
+def _accumulate(totals: dict, metrics: dict, names: tuple[str, ...]) -> dict:
+    """`totals` (`_zeros_metrics`' keys) with one step's `metrics` added where their flags are set: a
+    running sum, or maximum for `MAX_REDUCED`, and each flag's count of steps. A running total in the
+    loop's carry instead of a buffer of every step's value: no per-step write of each metric to memory."""
+    totals = dict(totals)
+    for name in names:
+        flag, v = metrics[_flag(name)], metrics[name]
+        if name in MAX_REDUCED:
+            totals[name] = jnp.maximum(totals[name], jnp.where(flag > 0, v, 0.0))
+        else:
+            totals[name] = totals[name] + jnp.where(flag > 0, v, 0.0)
+    for f in dict.fromkeys(map(_flag, names)):
+        totals[f] = totals[f] + metrics[f]
+    return totals
+
+
+def _finish(totals: dict, names: tuple[str, ...]) -> dict:
+    """Each metric over the steps that recorded it (`_accumulate`'s totals): the mean, or the maximum
+    (at least 0) for `MAX_REDUCED`; with its count of steps (name + "_n")."""
     out = {}
     for name in names:
-        flag = per_step[_flag(name)]
-        n = jnp.sum(flag)
-        if name in MAX_REDUCED:
-            out[name] = jnp.max(jnp.where(flag > 0, per_step[name], -jnp.inf), initial=0.0)
-        else:
-            out[name] = jnp.sum(per_step[name] * flag) / jnp.maximum(n, 1.0)
+        n = totals[_flag(name)]
+        out[name] = totals[name] if name in MAX_REDUCED else totals[name] / jnp.maximum(n, 1.0)
         out[name + "_n"] = n
     return out
+
+
+def _reduce_steps(per_step: dict, names: tuple[str, ...] = METRIC_NAMES) -> dict:
+    """`_finish` of every step of `per_step` (arrays over steps) accumulated in order."""
+    totals, _ = jax.lax.scan(lambda acc, m: (_accumulate(acc, m, names), None), _zeros_metrics(names), per_step)
+    return _finish(totals, names)
 
 
 def _masks_changed(start: AgentState, end: AgentState) -> dict:
@@ -140,12 +158,16 @@ def make_client_update(config: Config, env: DynamicEnv, strategy: Strategy) -> C
         averaged over the steps. `reset_axis`: see `DynamicEnv.step`."""
         if topology_on:
             start = client.agent
-            client, per_step = segments(client, t0, reset_axis)
+            client, totals = segments(client, t0, reset_axis)
             changed = _masks_changed(start, client.agent)
         else:
-            client, per_step = jax.lax.scan(lambda c, t: step(c, t, reset_axis), client, t0 + jnp.arange(n_local))
+            def one(carry, t):
+                client, metrics = step(carry[0], t, reset_axis)
+                return (client, _accumulate(carry[1], metrics, names)), None
+
+            (client, totals), _ = jax.lax.scan(one, (client, _zeros_metrics(names)), t0 + jnp.arange(n_local))
             changed = {}
-        return client, {**_reduce_steps(per_step, names), **changed}
+        return client, {**_finish(totals, names), **changed}
 
     def evaluate_actor(actor: dict, centre: Any, key: jax.Array, like: EpisodeState,
                        stop_axis: str | None = None) -> jax.Array:
@@ -290,23 +312,21 @@ def _make_segments(n_local: int, env_and_learn: Callable, next_topology_step: Ca
         Inside a step's loop XLA copied every mask twice per step (the conditional's pass-through branch
         and its output into the loop's carry); between segments that happens once per segment."""
         t_end = t0 + n_local
-        per_step = {name: jnp.zeros((n_local,)) for name in _zeros_metrics(names)}
 
         def one_step(carry):
-            client, t, per_step, _ = carry
+            client, t, totals, _ = carry
             client, metrics, k_learn = env_and_learn(client, t, reset_axis)
-            per_step = {k: buf.at[t - t0].set(metrics[k]) for k, buf in per_step.items()}
-            return client, t + 1, per_step, k_learn
+            return client, t + 1, _accumulate(totals, metrics, names), k_learn
 
         def segment(carry):
             due = next_topology_step(carry[1])
             stop = jnp.minimum(due + 1, t_end)
-            client, t, per_step, k_learn = jax.lax.while_loop(lambda c: c[1] < stop, one_step, carry)
+            client, t, totals, k_learn = jax.lax.while_loop(lambda c: c[1] < stop, one_step, carry)
             client = jax.lax.cond(t - 1 == due, lambda c: topology(c, due, k_learn), lambda c: c, client)
-            return client, t, per_step, k_learn
+            return client, t, totals, k_learn
 
-        carry = (client, jnp.asarray(t0, jnp.int32), per_step, client.key)
-        client, _, per_step, _ = jax.lax.while_loop(lambda c: c[1] < t_end, segment, carry)
-        return client, per_step
+        carry = (client, jnp.asarray(t0, jnp.int32), _zeros_metrics(names), client.key)
+        client, _, totals, _ = jax.lax.while_loop(lambda c: c[1] < t_end, segment, carry)
+        return client, totals
 
     return segments
