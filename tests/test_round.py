@@ -220,3 +220,13 @@ def test_compiled_local_step_leaves_the_masks_in_place():
     masks = sum(x.size for x in jax.tree.leaves((state.agent.actor.masks, state.agent.critic.masks,
                                                  state.agent.aux.masks)))
     assert _step_loop_copies(text, "pred") < 0.05 * masks  # inside the step: 2x the masks' bytes
+
+
+@pytest.mark.parametrize("method", ["Ours+QAvg", "QAvg"])  # drop/grow's segments, and the plain scan
+def test_compiled_local_phase_keeps_no_buffer_of_the_steps_metrics(method):
+    """Each metric is a running total in the step loop's carry: nothing the size of the phase's 37 steps
+    is written per step."""
+    config = small_config(method=method, clients=4, local_steps=37,
+                          sparse=SparseConfig(sparsity=0.5, topology_interval=5))
+    text, _ = compiled_local_phase(config)
+    assert re.search(r"f32\[4,37\]", text) is None
