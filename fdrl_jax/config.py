@@ -110,7 +110,12 @@ class QAvgConfig:
 class FedKLConfig:
     """FedKL's penalties (docs/baselines.md). Deterministic actor read as N(mu, (policy_std * max_action)^2)."""
 
-    policy_std: float = 0.1
+    # FedKL's targets were set for Gaussian policies whose std is of order 1 in [-1, 1] action units (a
+    # log-std near 0, where PPO and TRPO code starts it): 1.0 reads the actor on that scale. At TD3's
+    # exploration noise (0.1) every KL is 100x larger: beta sits at its cap on most clients and the
+    # square-root term pulls 10x harder, which holds Pendulum's actor near the round's global model
+    # (RESULTS.md, FedKL's reading of the deterministic actor)
+    policy_std: float = 1.0
     kl_target: float = 2e-4  # for KL(mu_old, mu)
     global_target: float = 7e-2  # for KL(mu_global, mu)
     beta: float = 1.0  # initial beta

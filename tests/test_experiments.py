@@ -722,8 +722,10 @@ def test_the_grids_that_results_md_runs_load_as_written():
     grids = Path(__file__).resolve().parents[1] / "experiments" / "grids"
     cells = {p.stem: load_grid(str(p)) for p in sorted(grids.glob("*.toml"))}
     assert {name: len(c) for name, c in cells.items()} == {"ablate": 4, "ablate_cartpole": 4, "alpha": 3, "long": 4,
-                                                           "update_order": 2}
-    assert all(c.config.seeds == 10 for group in cells.values() for c in group)
+                                                           "update_order": 2, "fedkl_std": 5, "fedkl_std_cartpole": 2}
+    screens = ("fedkl_std", "fedkl_std_cartpole")  # 5 seeds, 64-wide
+    assert all(c.config.seeds == (5 if name in screens else 10) for name, group in cells.items() for c in group)
+    assert [c.config.fedkl.policy_std for c in cells["fedkl_std"]] == [0.1, 0.3, 1.0, 3.0, 10.0]
     assert [c.config.aux.step_size for c in cells["alpha"]] == [1e-5, 3e-4, 1e-3]
     assert {c.config.rounds for c in cells["long"]} == {200}
     assert [(c.config.td3.update_order, c.config.td3.hidden) for c in cells["update_order"]] == [

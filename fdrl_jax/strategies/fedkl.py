@@ -58,7 +58,7 @@ def _download(client, global_payload, server):
     return client.replace(fed=client.fed.replace(global_params=g, old_params=g, updates=jnp.zeros((), jnp.int32)))
 
 
-def make_fedkl(average: str = "mean", policy_std: float = 0.1, kl_target: float = 2e-4,
+def make_fedkl(average: str = "mean", policy_std: float = 1.0, kl_target: float = 2e-4,
                global_target: float = 7e-2, beta: float = 1.0, sigma: float = 1.0,
                snapshot_interval: int = 10) -> Strategy:
     def init_client(agent):
