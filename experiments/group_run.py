@@ -79,7 +79,7 @@ def run_planned_group(group: list[Cell], out_root: str | Path, *, force: bool, r
         stopped = _run_chunks(session, checkpoint_every, progress, on_chunk)
     summaries = _finish(session, group, out_root, time.perf_counter() - t_start, compile_s)
     if stopped is not None:  # the run is whole; what was asked to stop is whatever would come after it
-        raise Interrupted(f"stopped in the last round of {session.names}, which is finished and summarised; "
+        raise Interrupted(f"stopped in the last round of {session.plan.names}, which is finished and summarised; "
                           "cells not yet run are not started (continue with --resume)", stopped)
     return summaries
 
@@ -144,10 +144,6 @@ class _Session:
     @property
     def offsets(self) -> np.ndarray:  # cell j's runs are offsets[j]:offsets[j + 1] of the batched axis
         return np.cumsum([0] + self.seeds)
-
-    @property
-    def names(self) -> str:
-        return self.plan.names
 
     @property
     def steps_per_round(self) -> int:
@@ -228,12 +224,12 @@ def _one_chunk(s: _Session, chunk_start: int, n: int, chunk_rounds: int,
                on_chunk: Callable[[int], None] | None) -> bool:
     """Run one chunk (its `n` rounds) and record them; True when a Ctrl-C came while it ran."""
     t0, out, interrupted = time.perf_counter(), None, False
-    oom = lambda: RunError(f"{s.names}: the device ran out of memory in round {chunk_start + 1} (another "
+    oom = lambda: RunError(f"{s.plan.names}: the device ran out of memory in round {chunk_start + 1} (another "
                            "process on it, or temporaries XLA did not count); the rounds before it are "
                            f"in metrics.jsonl ({s.kept('checkpoint')}); free the device or run fewer "
                            "seeds or clients at once")
     try:
-        with on_out_of_memory(oom), on_worker_failure(s.names, f"in round {chunk_start + 1}", "the rounds before "
+        with on_out_of_memory(oom), on_worker_failure(s.plan.names, f"in round {chunk_start + 1}", "the rounds before "
                                                       f"it are in metrics.jsonl ({s.kept('checkpoint')})"):
             out = s.compiled(s.state, chunk_start)
             metrics = jax.tree.map(np.asarray, out[1])  # synchronises with the device
